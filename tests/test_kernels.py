@@ -2,7 +2,7 @@ import cv2
 import numpy as np
 import pytest
 
-from quorumstereo.kernels import LOWEST, sobel_texture, zncc_ray
+from quorumstereo.kernels import LOWEST, plane_score, sobel_texture, zncc_ray
 
 
 def slow_zncc(L, R, u, v, d_lo, d_hi, r, dv=0):
@@ -97,3 +97,40 @@ def test_sobel_texture_matches_opencv():
         assert sobel_texture(img, u, v) == pytest.approx(want)
     assert sobel_texture(img, 1, 10) == 0.0  # too close to the border
     assert sobel_texture(np.full((20, 20), 7, np.uint8), 10, 10) == 0.0
+
+
+def slow_plane(L, R, u, v, d_c, slope, r, dv=0):
+    """Row by row: row ``v + j`` of the right window shifted by the plane's disparity there."""
+    H, W = L.shape
+    a = L[v - r:v + r + 1, u - r:u + r + 1].astype(np.float64)
+    rows = []
+    for j in range(-r, r + 1):
+        c = u - int(round(d_c + slope * j))
+        if c - r < 0 or c + r >= W:
+            return LOWEST
+        rows.append(R[v + dv + j, c - r:c + r + 1].astype(np.float64))
+    b = np.array(rows)
+    a0, b0 = a - a.mean(), b - b.mean()
+    den = np.sqrt((a0 ** 2).sum() * (b0 ** 2).sum())
+    return 0.0 if den < 1e-9 else float((a0 * b0).sum() / den)
+
+
+@pytest.mark.parametrize("d_c, slope", [(10.0, 0.0), (12.3, 0.56), (20.0, -1.3), (115.0, 0.0)])
+def test_plane_kernel_matches_numpy(pair, d_c, slope):
+    L, R = pair
+    for u, v, r in [(60, 30, 4), (50, 20, 2), (100, 40, 3)]:
+        assert plane_score(L, R, u, v, d_c, slope, radius=r) == pytest.approx(slow_plane(L, R, u, v, d_c, slope, r), abs=1e-9)
+
+
+def test_plane_kernel_recovers_a_sheared_plane():
+    # a right image whose rows are shifted by a disparity growing 0.5 px per row (like a floor)
+    rng = np.random.default_rng(3)
+    R = rng.integers(0, 256, (80, 200), dtype=np.uint8)
+    L = np.empty_like(R)
+    for v in range(80):
+        L[v] = np.roll(R[v], int(round(20 + 0.5 * (v - 40))))
+    assert plane_score(L, R, 100, 40, 20.0, 0.5, radius=4) == pytest.approx(1.0)
+    # the best single disparity is a poorer match
+    assert zncc_ray(L, R, 100, 40, 20, 20, radius=4)[0] < 0.8
+    with pytest.raises(ValueError, match="similarity must be one of"):
+        plane_score(L, R, 100, 40, 20.0, 0.5, similarity="census")

@@ -91,12 +91,16 @@ def test_scan_engine_on_same_kernels(rig, box12):
 def test_bare_floor_has_no_obstacle(rig):
     scene = Scene(floor=Floor(Texture(kind="noise", scale_m=5.0, seed=9)), walls=(), obstacles=())
     pair = render_pair(scene, rig, seed=6)
-    res = qs.locate(pair.left, pair.right, rig, seed=0)
-    # the floor within 3 m fills the bottom third of the view, steeply slanted in disparity
-    # (0.56 px per row), which square windows match poorly: few points, all of them floor
+    # bacteria may start on the floor (floor_skip_similarity=None): the floor within 3 m fills
+    # the bottom third of the view, steeply slanted in disparity (0.56 px per row), which
+    # square windows match poorly: few points, all of them floor
+    res = qs.locate(pair.left, pair.right, rig, seed=0, floor_skip_similarity=None)
     assert len(res) >= 5
     assert res.on_floor.all()
     assert res.obstacles == []  # ...and dropped
+    # by default they do not start where the floor matches, and still no obstacle is reported
+    res = qs.locate(pair.left, pair.right, rig, seed=0)
+    assert len(res) < 5 and res.obstacles == []
 
 
 def test_without_mount_height_everything_counts(rig, box12):
@@ -142,6 +146,7 @@ def test_size_checks_and_resizing(rig, box12):
     (dict(similarity="sad"), "similarity must be one of"),
     (dict(levels=5), "levels must be an integer in"),
     (dict(bogus=1), "unknown LocatorConfig fields: bogus"),
+    (dict(floor_skip_similarity=2.0), "floor_skip_similarity must be None or in"),
 ])
 def test_impossible_parameters(rig, box12, kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -186,3 +191,15 @@ def test_vertical_offset_is_measured_and_tolerated(rig, box12):
     loc0 = qs.Locator(rig, LocatorConfig(vertical_offset_px="auto"))
     loc0.locate(box12.left, box12.right)
     assert loc0.vertical_offset_px == 0
+
+
+def test_floor_pixels_are_not_where_bacteria_start(rig, box12):
+    # in robot mode a random pixel that matches at the floor's own disparity is skipped: fewer
+    # bacteria land on the floor and tumble, for the same points on what is an obstacle
+    off = [qs.locate(box12.left, box12.right, rig, seed=s, floor_skip_similarity=None) for s in range(3)]
+    on = [qs.locate(box12.left, box12.right, rig, seed=s) for s in range(3)]
+    assert sum(r.stats["tumbles"] for r in on) < 0.9 * sum(r.stats["tumbles"] for r in off)
+    assert sum(len(r) for r in on) >= sum(len(r) for r in off)
+    for r in on:
+        _, label = _depth_errors(r, box12)
+        assert np.sum(label == 3) >= 80

@@ -38,7 +38,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-from .kernels import LOWEST, _best_two_peaks, _ray_scores, _sobel_texture, _subpixel
+from .kernels import LOWEST, _best_two_peaks, _plane_score, _ray_scores, _sobel_texture, _subpixel
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -58,7 +58,7 @@ EngineParams = namedtuple("EngineParams", [
     "iterations", "settle", "h", "T", "p_quorum", "quorum_bonus",
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
-    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half",
+    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope",
 ])
 
 # Indices into the stats vector.
@@ -101,18 +101,18 @@ def _ray_d_range(u, v, p):
     return d_lo, d_hi
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _to_level(x, s):
     """Full-resolution pixel coordinate to pyramid level of scale ``s`` (pixel centres)."""
     return (x + 0.5) / s - 0.5
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _weight(g, g0):
     return g / (g + g0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _unique(s1, s2, ratio):
     """Ratio test on the costs ``1 - s`` of the best and second-best peak along a ray.
 
@@ -124,7 +124,7 @@ def _unique(s1, s2, ratio):
     return max(1.0 - s1, COST_FLOOR) <= ratio * max(1.0 - s2, COST_FLOOR)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _lvl_scores(Lp, Rp, lev, swap, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     """:func:`_ray_scores` on pyramid level ``lev`` (``swap``: from the right image to the left)."""
     if swap:
@@ -132,7 +132,7 @@ def _lvl_scores(Lp, Rp, lev, swap, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     return _ray_scores(Lp[lev], Rp[lev], u, v, dv, d_lo, d_hi, r, mode, out, acc)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
     """Sense a whole ray at pyramid level ``lev`` and climb to its best disparity.
 
@@ -162,7 +162,7 @@ def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
     return dk * s, s1, _unique(s1, s2, p.uniqueness)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
     """Chemotaxis along the ray at level ``lev``: a short scan of ``+-refine_r`` around ``d0``.
 
@@ -191,7 +191,7 @@ def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
     return centre * s, s1, False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _peak_near(Lp, Rp, lev, swap, u, v, dv, dc, half, r, p, scratch, acc, stats):
     """Best integer disparity in ``dc +- half`` at level ``lev`` and its score."""
     n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, dc - half, dc + half, r, p.mode, scratch, acc)
@@ -200,7 +200,7 @@ def _peak_near(Lp, Rp, lev, swap, u, v, dv, dc, half, r, p, scratch, acc, stats)
     return dc - half + best, s1
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _peak_sub(Lp, Rp, lev, u, v, dv, dc, half, r, floor_s, p, scratch, acc, stats):
     """Sub-pixel peak in ``dc +- half`` at level ``lev``; ``ok`` if it is interior and at least ``floor_s``."""
     n = _lvl_scores(Lp, Rp, lev, False, u, v, dv, dc - half, dc + half, r, p.mode, scratch, acc)
@@ -300,11 +300,31 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
 
 
 @njit(cache=True, nogil=True)
-def _random_textured_pixel(L0, margin, p, out4, tries):
+def _looks_like_floor(L0, R0, u, v, p):
+    """Whether pixel ``(u, v)`` sees the floor: its window matches at the floor's disparity.
+
+    In robot mode the floor plane is known, so is its disparity at every row below the
+    horizon; one window sheared along that plane (the floor's disparity grows row by row)
+    tells a floor pixel at the cost of a single match instead of a scan of the whole ray.
+    """
+    if not p.use_floor or p.floor_skip > 1.0:
+        return False
+    ui = int(round(u))
+    vi = int(round(v))
+    d_f = (vi - p.cy0) * p.floor_slope - p.doffs
+    if d_f < p.d_guard or d_f > p.d_max or vi - p.cy0 < 2 * p.r_fine:
+        return False
+    return _plane_score(L0, R0, ui, vi, p.dv, d_f, p.floor_slope, p.r_fine, p.mode) >= p.floor_skip
+
+
+@njit(cache=True, nogil=True)
+def _random_textured_pixel(L0, R0, margin, p, out4, tries):
     """A random pixel whose ray crosses the volume and whose texture passes the gate.
 
     A bacterium landing on a uniform region senses its low value at once (the Sobel weight
-    of equation 4) and tumbles again, up to ``tries`` times. Writes ``(u, v, d_lo, d_hi)``.
+    of equation 4) and tumbles again, up to ``tries`` times; in robot mode so does one that
+    lands on the floor (:func:`_looks_like_floor`), which is no obstacle. Writes
+    ``(u, v, d_lo, d_hi)``.
     """
     H, W = L0.shape
     got = False
@@ -319,12 +339,12 @@ def _random_textured_pixel(L0, margin, p, out4, tries):
         out4[2] = dlo
         out4[3] = dhi
         got = True
-        if _sobel_texture(L0, int(round(u)), int(round(v))) >= p.texture_min:
+        if _sobel_texture(L0, int(round(u)), int(round(v))) >= p.texture_min and not _looks_like_floor(L0, R0, u, v, p):
             return True
     return got
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _xyz(u, v, d, p, out3):
     z = p.fxb / max(d + p.doffs, 1e-9)
     out3[0] = (u - p.cx0) * z / p.fx - 0.5 * p.fxb / p.fx
@@ -350,7 +370,7 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _on_floor(work, i, p):
     """Whether bacterium ``i`` (position in ``work[i, 0:3]``) rests on the floor (robot mode)."""
     return p.use_floor and work[i, 1] < p.floor_y + p.floor_tol
@@ -450,7 +470,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             bstate[i] = STATE_SEEDED
             stats[ST_SEEDED] += 1
             continue
-        if _random_textured_pixel(Lp[0], margin, p, tmp4, p.tumble_tries):
+        if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries):
             _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit, work,
                    scratch, acc, stats)
         else:
@@ -575,7 +595,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                             stats[ST_TO_GROUP] += 1
             if not moved:
                 # tumble: immigrate to a fresh random place
-                if _random_textured_pixel(Lp[0], margin, p, tmp4, p.tumble_tries):
+                if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries):
                     _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit,
                            work, scratch, acc, stats)
                     stats[ST_TUMBLE] += 1
@@ -645,7 +665,7 @@ def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc):
         bu[i] = 0.0
         bv[i] = 0.0
         bd[i] = 0.0
-        if not _random_textured_pixel(L, margin, p, tmp4, p.tumble_tries):
+        if not _random_textured_pixel(L, R, margin, p, tmp4, p.tumble_tries):
             continue
         u = tmp4[0]
         v = tmp4[1]

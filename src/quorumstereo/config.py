@@ -70,6 +70,10 @@ class LocatorConfig:
     avoid_floor : bool
         In robot mode (mount height known), a bacterium resting on the floor counts as slow
         and moves on: the floor is no obstacle, so the colony gathers on what is.
+    floor_skip_similarity : float or None
+        In robot mode, a random pixel whose window matches the floor's own disparity (a
+        window sheared along the known floor plane) with at least this similarity is not
+        where a bacterium starts: it would only find the floor. ``None``: start anywhere.
     quorum_bonus : float
         Relative rise of the fitness of a bacterium near a quorum.
     immigration : float
@@ -142,6 +146,7 @@ class LocatorConfig:
     quorum_share: float = 0.3
     recruit_share: float = 0.4
     avoid_floor: bool = True
+    floor_skip_similarity: float | None = 0.8
     quorum_bonus: float = 0.25
     immigration: float = 0.3
     refine_radius_px: int = 2
@@ -195,6 +200,10 @@ class LocatorConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1]; got {v!r}")
+        if self.floor_skip_similarity is not None:
+            v = self.floor_skip_similarity
+            if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):
+                raise ValueError(f"floor_skip_similarity must be None or in [-1, 1]; got {v!r}")
         for name in ("min_similarity", "settle_fitness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):

@@ -31,7 +31,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["SIM_ZNCC", "SIM_SSD", "SIMILARITIES", "LOWEST", "zncc_ray", "ssd_sigma"]
+__all__ = ["SIM_ZNCC", "SIM_SSD", "SIMILARITIES", "LOWEST", "zncc_ray", "plane_score", "sobel_texture", "ssd_sigma"]
 
 SIM_ZNCC = 0
 SIM_SSD = 1
@@ -90,9 +90,11 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
             a = np.float32(rowL[u + i])
             sL += a
             sL2 += a * a
-            c = cmin + i
+            # a slice, so the candidate index is provably non-negative: without the
+            # negative-index wraparound the compiler vectorises this loop (2-4x faster)
+            seg = rowR[cmin + i:cmin + i + m]
             for t in range(m):
-                b = np.float32(rowR[c + t])
+                b = np.float32(seg[t])
                 sR[t] += b
                 sR2[t] += b * b
                 sLR[t] += a * b
@@ -248,6 +250,41 @@ def _sobel_texture(img, u, v):
     return s / 9.0
 
 
+@njit(cache=True, nogil=True)
+def _plane_score(L, R, u, v, dv, d_c, slope, r, mode):
+    """Similarity of the left window at ``(u, v)`` with a right window sheared along a plane.
+
+    Row ``v + j`` of the window is compared at disparity ``d_c + slope * j`` (rounded): the
+    disparity of a plane whose disparity grows by ``slope`` per image row, as the floor's
+    does. Returns ``LOWEST`` when a window leaves either image.
+    """
+    H, W = L.shape
+    vr = v + dv
+    if not (_window_inside(H, W, u, v, r) and vr - r >= 0 and vr + r < H):
+        return LOWEST
+    sL = 0.0
+    sL2 = 0.0
+    sR = 0.0
+    sR2 = 0.0
+    sLR = 0.0
+    for j in range(-r, r + 1):
+        c = u - int(round(d_c + slope * j))
+        if c - r < 0 or c + r >= W:
+            return LOWEST
+        rowL = L[v + j]
+        rowR = R[vr + j]
+        for i in range(-r, r + 1):
+            a = float(rowL[u + i])
+            b = float(rowR[c + i])
+            sL += a
+            sL2 += a * a
+            sR += b
+            sR2 += b * b
+            sLR += a * b
+    N = float((2 * r + 1) * (2 * r + 1))
+    return _finish_score(mode, N, sL, sL2, N * sL2 - sL * sL, sR, sR2, sLR)
+
+
 def zncc_ray(left, right, u, v, d_lo, d_hi, *, radius=4, dv=0, similarity="zncc"):
     """Similarity of the left window at ``(u, v)`` with the right image along its ray.
 
@@ -288,6 +325,36 @@ def zncc_ray(left, right, u, v, d_lo, d_hi, *, radius=4, dv=0, similarity="zncc"
     _ray_scores(left, right, int(u), int(v), int(dv), int(d_lo), int(d_hi), int(radius),
                 SIMILARITIES[similarity], out, acc)
     return out
+
+
+def plane_score(left, right, u, v, disparity_px, slope_px_per_row, *, radius=4, dv=0, similarity="zncc"):
+    """Similarity of the left window at ``(u, v)`` with the right window of a plane.
+
+    Row ``v + j`` of the window is matched at disparity ``disparity_px + slope_px_per_row * j``
+    (rounded to whole pixels), the disparity of a plane such as the floor.
+
+    Parameters
+    ----------
+    left, right : (H, W) uint8 ndarray
+    u, v : int
+        Left pixel (column, row).
+    disparity_px : float
+        Disparity of the plane at row ``v``.
+    slope_px_per_row : float
+        Growth of the plane's disparity per image row.
+    radius, dv, similarity
+        As in :func:`zncc_ray`.
+
+    Returns
+    -------
+    float
+        The similarity, ``LOWEST`` where a window leaves either image.
+    """
+    if similarity not in SIMILARITIES:
+        raise ValueError(f"similarity must be one of {sorted(SIMILARITIES)}, got {similarity!r}")
+    return float(_plane_score(np.ascontiguousarray(left, dtype=np.uint8), np.ascontiguousarray(right, dtype=np.uint8),
+                              int(u), int(v), int(dv), float(disparity_px), float(slope_px_per_row), int(radius),
+                              SIMILARITIES[similarity]))
 
 
 def sobel_texture(image, u, v):
