@@ -94,10 +94,11 @@ def test_bare_floor_has_no_obstacle(rig):
     # bacteria may start on the floor (floor_skip_similarity=None): the floor within 3 m fills
     # the bottom third of the view, steeply slanted in disparity (0.56 px per row), which
     # square windows match poorly: few points, all of them floor
-    res = qs.locate(pair.left, pair.right, rig, seed=0, floor_skip_similarity=None)
-    assert len(res) >= 5
-    assert res.on_floor.all()
-    assert res.obstacles == []  # ...and dropped
+    runs = [qs.locate(pair.left, pair.right, rig, seed=s, floor_skip_similarity=None) for s in range(3)]
+    assert sum(len(r) for r in runs) >= 5
+    for res in runs:
+        assert res.on_floor.all()
+        assert res.obstacles == []  # ...and dropped
     # by default they do not start where the floor matches, and still no obstacle is reported
     res = qs.locate(pair.left, pair.right, rig, seed=0)
     assert len(res) < 5 and res.obstacles == []
@@ -147,6 +148,7 @@ def test_size_checks_and_resizing(rig, box12):
     (dict(levels=5), "levels must be an integer in"),
     (dict(bogus=1), "unknown LocatorConfig fields: bogus"),
     (dict(floor_skip_similarity=2.0), "floor_skip_similarity must be None or in"),
+    (dict(barren_repulsion=-1.0), "barren_repulsion must be a non-negative number"),
 ])
 def test_impossible_parameters(rig, box12, kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -203,3 +205,15 @@ def test_floor_pixels_are_not_where_bacteria_start(rig, box12):
     for r in on:
         _, label = _depth_errors(r, box12)
         assert np.sum(label == 3) >= 80
+
+
+def test_immigrants_avoid_where_the_far_wall_was_sensed(rig):
+    # a wall beyond the volume (4 m > 3 m) fills most of the view: bacteria that sensed it leave
+    # a repellent, so later immigrants tumble less and more of them settle on the box
+    pair = render_pair(box_scene(rig, box_z_m=1.5, box_x_m=0.1, wall_z_m=4.0), rig, preset="day", seed=5)
+    runs = {a: [qs.locate(pair.left, pair.right, rig, seed=s, barren_repulsion=a) for s in range(4)]
+            for a in (0.0, 2.0)}
+    tumbles = {a: sum(r.stats["tumbles"] for r in rs) for a, rs in runs.items()}
+    on_box = {a: sum(int(np.sum(_depth_errors(r, pair)[1] == 3)) for r in rs) for a, rs in runs.items()}
+    assert tumbles[2.0] < 0.95 * tumbles[0.0]
+    assert on_box[2.0] >= on_box[0.0]

@@ -48,6 +48,11 @@ STATE_UNSETTLED = 0
 STATE_REJECTED_FINE = 2
 STATE_SEEDED = 3  # during a run: carried over from the last frame, already at full resolution
 
+#: Cells (rows, columns) of the grid over the left image where bacteria that sensed a surface
+#: beyond the volume leave a repellent.
+BARREN_GRID = (24, 32)
+
+
 #: Least cost ``1 - similarity`` in the uniqueness test.
 COST_FLOOR = 0.02
 
@@ -58,7 +63,7 @@ EngineParams = namedtuple("EngineParams", [
     "iterations", "settle", "h", "T", "p_quorum", "quorum_bonus",
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
-    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope",
+    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel",
 ])
 
 # Indices into the stats vector.
@@ -317,14 +322,23 @@ def _looks_like_floor(L0, R0, u, v, p):
     return _plane_score(L0, R0, ui, vi, p.dv, d_f, p.floor_slope, p.r_fine, p.mode) >= p.floor_skip
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _cell(barren, u, v, W, H):
+    """Cell of the barren-territory grid ``barren`` ``(GY, GX)`` holding pixel ``(u, v)``."""
+    gy, gx = barren.shape
+    return min(int(v * gy / H), gy - 1), min(int(u * gx / W), gx - 1)
+
+
 @njit(cache=True, nogil=True)
-def _random_textured_pixel(L0, R0, margin, p, out4, tries):
+def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
     """A random pixel whose ray crosses the volume and whose texture passes the gate.
 
     A bacterium landing on a uniform region senses its low value at once (the Sobel weight
     of equation 4) and tumbles again, up to ``tries`` times; in robot mode so does one that
-    lands on the floor (:func:`_looks_like_floor`), which is no obstacle. Writes
-    ``(u, v, d_lo, d_hi)``.
+    lands on the floor (:func:`_looks_like_floor`), which is no obstacle, and, with probability
+    ``a k / (1 + a k)`` (``a = p.repel``), one that lands in a cell of ``barren`` where ``k`` bacteria have already
+    sensed a surface beyond the volume (a repellent left by those that found nothing there).
+    Writes ``(u, v, d_lo, d_hi)``.
     """
     H, W = L0.shape
     got = False
@@ -333,6 +347,10 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries):
         v = margin + np.random.random() * (H - 1 - 2 * margin)
         dlo, dhi = _ray_d_range(u, v, p)
         if dhi < dlo:
+            continue
+        cy, cx = _cell(barren, u, v, W, H)
+        k = barren[cy, cx]
+        if k > 0.0 and p.repel > 0.0 and np.random.random() * (1.0 + p.repel * k) < p.repel * k:
             continue
         out4[0] = u
         out4[1] = v
@@ -353,7 +371,7 @@ def _xyz(u, v, d, p, out3):
 
 
 @njit(cache=True, nogil=True)
-def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
+def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren):
     """Place bacterium ``i`` at pixel ``(u, v)`` and let it sense its whole ray at the top level."""
     bu[i] = u
     bv[i] = v
@@ -368,6 +386,11 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     bfit[i] = max(s1, 0.0) * _weight(g, p.texture_scale) if s1 > LOWEST else LOWEST
     inside = d >= dlo - 0.5 * (1 << p.levels)
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
+    if uniq and not inside and s1 >= p.min_similarity:
+        # a clear surface beyond the volume (a far wall): nothing to find here
+        H, W = Lp[0].shape
+        cy, cx = _cell(barren, u, v, W, H)
+        barren[cy, cx] += 1.0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -441,14 +464,17 @@ def _seeded(Lp, Rp, i, u, v, d, margin, p, bu, bv, bd, bsim, bfit, work, scratch
 
 
 @njit(cache=True, nogil=True)
-def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work):
+def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
     ``work`` is an ``(agents, 9)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
     4 neighbour count, 5 near-quorum flag, 6-7 the ray's disparity range in the volume, 8 how
     far (px, signed) a carried-over bacterium climbed from its predicted disparity (0 for others).
+    ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
+    surface beyond the volume in each cell (reset here); immigrants avoid those cells.
     """
     np.random.seed(p.seed)
+    barren[:, :] = 0.0
     m = p.agents
     H, W = Lp[0].shape
     top = p.levels
@@ -470,9 +496,9 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             bstate[i] = STATE_SEEDED
             stats[ST_SEEDED] += 1
             continue
-        if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries):
+        if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries, barren):
             _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit, work,
-                   scratch, acc, stats)
+                   scratch, acc, stats, barren)
         else:
             bu[i] = 0.5 * W
             bv[i] = 0.5 * H
@@ -504,12 +530,14 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         _sort_by_depth(order, work, m)
         for a in range(m):
             i = order[a]
+            if work[i, 3] == 0.0:
+                continue
             for b in range(a + 1, m):
                 j = order[b]
                 dz = work[j, 2] - work[i, 2]
                 if dz >= 0.5 * p.h:
                     break
-                if work[i, 3] == 0.0 or work[j, 3] == 0.0:
+                if work[j, 3] == 0.0:
                     continue
                 dx = work[i, 0] - work[j, 0]
                 dy = work[i, 1] - work[j, 1]
@@ -521,28 +549,24 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             if work[k, 4] > p.T:
                 n_quorum += 1
         stats[ST_QUORUM] = max(stats[ST_QUORUM], n_quorum)
-        # the region within h of a quorum bacterium becomes more attractive
+        # the region within h of a quorum bacterium becomes more attractive; the rise decides
+        # only for a settled bacterium whose value lies just below the settling level (the others
+        # stay or move whatever it is), so only those look for a quorum bacterium within h
         if n_quorum > 0:
-            for a in range(m):
-                i = order[a]
-                for b in range(a + 1, m):
-                    j = order[b]
-                    dz = work[j, 2] - work[i, 2]
-                    if dz >= p.h:
-                        break
-                    qi = work[i, 4] > p.T
-                    qj = work[j, 4] > p.T
-                    if not (qi or qj):
-                        continue
-                    dx = work[i, 0] - work[j, 0]
-                    dy = work[i, 1] - work[j, 1]
-                    if dx * dx + dy * dy + dz * dz < hh:
-                        if qj:
-                            work[i, 5] = 1.0
-                        if qi:
-                            work[j, 5] = 1.0
+            for i in range(m):
+                if work[i, 3] == 0.0 or bfit[i] >= p.settle or bfit[i] * (1.0 + p.quorum_bonus) < p.settle:
+                    continue
                 if work[i, 4] > p.T:
                     work[i, 5] = 1.0
+                    continue
+                for j in range(m):
+                    if work[j, 4] > p.T:
+                        dx = work[i, 0] - work[j, 0]
+                        dy = work[i, 1] - work[j, 1]
+                        dz = work[i, 2] - work[j, 2]
+                        if dx * dx + dy * dy + dz * dz < hh:
+                            work[i, 5] = 1.0
+                            break
         # recruitment weights: settled bacteria off the floor, the lonelier the stronger
         # (a pioneer on a small obstacle calls others to it)
         total = 0.0
@@ -590,14 +614,14 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                             # the group's depth fits here: the bacterium moves there and senses
                             # its whole ray (the group's depth must be this ray's unique best)
                             _sense(Lp, Rp, i, nu, nv, dlo, dhi, p, bu, bv, bd, bsim, bfit, work,
-                                   scratch, acc, stats)
+                                   scratch, acc, stats, barren)
                             moved = True
                             stats[ST_TO_GROUP] += 1
             if not moved:
                 # tumble: immigrate to a fresh random place
-                if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries):
+                if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries, barren):
                     _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit,
-                           work, scratch, acc, stats)
+                           work, scratch, acc, stats, barren)
                     stats[ST_TUMBLE] += 1
         n_now = 0
         for i in range(m):
@@ -650,9 +674,10 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
 
 
 @njit(cache=True, nogil=True)
-def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc):
+def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, barren):
     """The sparse exhaustive scan: ``p.agents`` random textured pixels, whole range, full resolution."""
     np.random.seed(p.seed)
+    barren[:, :] = 0.0  # the scan draws its pixels once: no territory to avoid
     margin = float(p.r_fine + p.consistency_px + 2)
     tmp4 = np.empty(4)
     for i in range(N_STATS):
@@ -665,7 +690,7 @@ def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc):
         bu[i] = 0.0
         bv[i] = 0.0
         bd[i] = 0.0
-        if not _random_textured_pixel(L, R, margin, p, tmp4, p.tumble_tries):
+        if not _random_textured_pixel(L, R, margin, p, tmp4, p.tumble_tries, barren):
             continue
         u = tmp4[0]
         v = tmp4[1]
@@ -737,6 +762,40 @@ def _reported(bu, bv, bfit, bstate, width, out):
     return m
 
 
+@njit(cache=True, nogil=True)
+def _gather(bu, bv, bd, bfit, bstate, work, width, p, idx, uv, disp, fit, pts, climb):
+    """The reported bacteria (one per pixel) as arrays: pixel, disparity, confidence in [0, 1],
+    rig-frame point and the signed climb of a carried-over bacterium; returns their number."""
+    n = _reported(bu, bv, bfit, bstate, width, idx)
+    xyz = np.empty(3)
+    for k in range(n):
+        i = idx[k]
+        uv[k, 0] = bu[i]
+        uv[k, 1] = bv[i]
+        disp[k] = bd[i]
+        fit[k] = min(max(bfit[i], 0.0), 1.0)
+        _xyz(bu[i], bv[i], bd[i], p, xyz)
+        pts[k, 0] = xyz[0]
+        pts[k, 1] = xyz[1]
+        pts[k, 2] = xyz[2]
+        climb[k] = work[i, 8]
+    return n
+
+
+def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
+    """``(uv, disparity, fitness, points_in_rig, climb)`` of the reported bacteria of the last run."""
+    m = buffers.agents
+    idx = np.empty(m, np.int64)
+    uv = np.empty((m, 2))
+    disp = np.empty(m)
+    fit = np.empty(m)
+    pts = np.empty((m, 3))
+    climb = np.empty(m)
+    n = _gather(buffers.bu, buffers.bv, buffers.bd, buffers.bfit, buffers.bstate, buffers.work, int(width),
+                params, idx, uv, disp, fit, pts, climb)
+    return uv[:n], disp[:n], fit[:n], pts[:n], climb[:n]
+
+
 def reported_indices(buffers: "EngineBuffers", width: int) -> np.ndarray:
     """Indices of the reported bacteria of the last run, one per pixel (the fittest)."""
     out = np.empty(buffers.agents, np.int64)
@@ -763,6 +822,7 @@ class EngineBuffers:
         self.scratch = np.zeros(n)
         self.acc = np.zeros((3, n), np.float32)
         self.work = np.zeros((agents, 9))
+        self.barren = np.zeros(BARREN_GRID)
 
     def ensure(self, agents: int, max_disp_span: int) -> None:
         if agents != self.agents or self.scratch.shape[0] < max_disp_span + 8:
@@ -792,10 +852,10 @@ def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers
     seeds = _NO_SEEDS if seeds is None else np.ascontiguousarray(seeds, dtype=np.float64).reshape(-1, 3)
     _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work)
+            buffers.work, buffers.barren)
 
 
 def run_scan(left, right, params: EngineParams, buffers: EngineBuffers) -> None:
     """Run the sparse exhaustive scan on full-resolution ``(H, W)`` uint8 images."""
     _scan(left, right, params, buffers.bu, buffers.bv, buffers.bd, buffers.bsim, buffers.bfit,
-          buffers.bstate, buffers.stats, buffers.scratch, buffers.acc)
+          buffers.bstate, buffers.stats, buffers.scratch, buffers.acc, buffers.barren)

@@ -74,6 +74,10 @@ class LocatorConfig:
         In robot mode, a random pixel whose window matches the floor's own disparity (a
         window sheared along the known floor plane) with at least this similarity is not
         where a bacterium starts: it would only find the floor. ``None``: start anywhere.
+    barren_repulsion : float
+        ``a``: a bacterium that senses a clear surface beyond the volume (a far wall) leaves a
+        repellent in its cell of a 32x24 grid over the image; an immigrant drawn in a cell
+        marked ``k`` times goes elsewhere with probability ``a k / (1 + a k)``. 0: no repellent.
     quorum_bonus : float
         Relative rise of the fitness of a bacterium near a quorum.
     immigration : float
@@ -147,6 +151,7 @@ class LocatorConfig:
     recruit_share: float = 0.4
     avoid_floor: bool = True
     floor_skip_similarity: float | None = 0.8
+    barren_repulsion: float = 2.0
     quorum_bonus: float = 0.25
     immigration: float = 0.3
     refine_radius_px: int = 2
@@ -194,6 +199,7 @@ class LocatorConfig:
         for name in ("volume_width_m", "volume_height_m", "quorum_radius_m", "link_radius_m", "texture_scale"):
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
+                     "barren_repulsion",
                      "receptor_tolerance_px", "track_tolerance_px"):
             _non_negative(name, getattr(self, name))
         for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration"):

@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from .colony import EngineBuffers, EngineParams, reported_indices, run_colony, run_scan, stats_dict
+from .colony import EngineBuffers, EngineParams, gather_reported, run_colony, run_scan, stats_dict
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .obstacles import group_obstacles
@@ -98,7 +98,8 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         floor_y=float(-rig.mount_height_m) if rig.mount_height_m is not None else 0.0,
         p_recruit=float(config.recruit_share), unique_half=int(config.uniqueness_span_px) if levels > 0 else 0,
         floor_skip=2.0 if config.floor_skip_similarity is None else float(config.floor_skip_similarity),
-        floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0)
+        floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
+        repel=float(config.barren_repulsion))
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,
@@ -261,12 +262,8 @@ class Locator:
             run_scan(gl, gr, params._replace(dv=self._dv), buf)
         t3 = time.perf_counter()
         # several bacteria may settle on the same pixel: the fittest of each is reported
-        sel = reported_indices(buf, rig.width)
-        self._last_climb = buf.work[sel, 8] if cfg.engine == "bacteria" else np.zeros(sel.size)
-        uv = np.stack([buf.bu[sel], buf.bv[sel]], axis=1)
-        disp = buf.bd[sel]
-        fit = np.clip(buf.bfit[sel], 0.0, 1.0)
-        points = rig.triangulate(uv, disp)
+        uv, disp, fit, points, climb = gather_reported(buf, rig.width, params)
+        self._last_climb = climb if cfg.engine == "bacteria" else np.zeros(climb.size)
         ids, obstacles, on_floor = group_obstacles(
             points, uv, fit, mount_height_m=rig.mount_height_m, floor_tolerance_m=cfg.floor_tolerance_m,
             link_radius_m=cfg.link_radius_m, min_points=cfg.min_obstacle_points)

@@ -187,6 +187,40 @@ def _group_stats(pts, uv, conf, keep, parent, min_points, label, stats):
     return ng
 
 
+@njit(cache=True, nogil=True)
+def _group_all(pts, uv, conf, floor_limit_y, link_m, ref_depth_m, min_points, ids, on_floor, parent, label, st):
+    """Floor mask, linking, group statistics and ids ordered nearest first, in one pass.
+
+    ``floor_limit_y``: points with ``y`` below it are floor (``-inf``: none). Writes ``ids``
+    (``-1`` none), ``on_floor`` and the first ``ng`` rows of ``st`` in id order; returns ``ng``.
+    """
+    n = pts.shape[0]
+    keep = np.empty(n, np.bool_)
+    any_kept = False
+    for i in range(n):
+        on_floor[i] = pts[i, 1] < floor_limit_y
+        keep[i] = (not on_floor[i]) and np.isfinite(pts[i, 0]) and np.isfinite(pts[i, 1]) and np.isfinite(pts[i, 2])
+        any_kept = any_kept or keep[i]
+        ids[i] = -1
+    if not any_kept:
+        return 0
+    _link_components(pts, keep, link_m, ref_depth_m, parent)
+    ng = _group_stats(pts, uv, conf, keep, parent, min_points, label, st)
+    if ng == 0:
+        return 0
+    order = np.argsort(st[:ng, 1], kind="mergesort")  # nearest first (stable)
+    rank = np.empty(ng, np.int64)
+    for k in range(ng):
+        rank[order[k]] = k
+    for i in range(n):
+        if label[i] >= 0:
+            ids[i] = rank[label[i]]
+    tmp = st[:ng].copy()
+    for k in range(ng):
+        st[k] = tmp[order[k]]
+    return ng
+
+
 def group_obstacles(points_in_rig: np.ndarray, uv: np.ndarray, confidence: np.ndarray, *,
                     mount_height_m: float | None = None, floor_tolerance_m: float = 0.06,
                     link_radius_m: float = 0.25, link_reference_depth_m: float = 1.5,
@@ -218,28 +252,22 @@ def group_obstacles(points_in_rig: np.ndarray, uv: np.ndarray, confidence: np.nd
         raise ValueError(f"link_radius_m must be positive, got {link_radius_m}")
     pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
     n = pts.shape[0]
-    on_floor = floor_mask(pts, mount_height_m, tolerance_m=floor_tolerance_m)
-    keep = ~on_floor & np.all(np.isfinite(pts), axis=1)
-    ids = np.full(n, -1, np.int64)
-    if n == 0 or not keep.any():
-        return ids, [], on_floor
     uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
     conf = np.ascontiguousarray(confidence, dtype=np.float64).reshape(-1)
+    ids = np.empty(n, np.int64)
+    on_floor = np.empty(n, np.bool_)
     parent = np.empty(n, np.int64)
-    _link_components(pts, keep, float(link_radius_m), float(link_reference_depth_m), parent)
     label = np.empty(n, np.int64)
     st = np.empty((n, 16))
-    ng = _group_stats(pts, uv, conf, keep, parent, int(min_points), label, st)
-    order = np.argsort(st[:ng, 1], kind="stable")  # nearest first
-    rank = np.empty(ng, np.int64)
-    rank[order] = np.arange(ng)
-    ids[label >= 0] = rank[label[label >= 0]]
+    floor_limit = -np.inf if mount_height_m is None else -float(mount_height_m) + floor_tolerance_m
+    ng = _group_all(pts, uv, conf, floor_limit, float(link_radius_m), float(link_reference_depth_m),
+                    int(min_points), ids, on_floor, parent, label, st) if n else 0
     obstacles = []
-    for k, g in enumerate(order):
-        c = st[g, 0]
+    for k in range(ng):
+        c = st[k, 0]
         obstacles.append(Obstacle(
-            id=k, nearest_distance=float(st[g, 1]), centroid=st[g, 2:5] / c,
-            bbox_min=st[g, 5:8].copy(), bbox_max=st[g, 8:11].copy(), n_points=int(c),
-            confidence=float(min(max(st[g, 11] / c, 0.0), 1.0)),
-            uv_min=st[g, 12:14].copy(), uv_max=st[g, 14:16].copy()))
+            id=k, nearest_distance=float(st[k, 1]), centroid=st[k, 2:5] / c,
+            bbox_min=st[k, 5:8].copy(), bbox_max=st[k, 8:11].copy(), n_points=int(c),
+            confidence=float(min(max(st[k, 11] / c, 0.0), 1.0)),
+            uv_min=st[k, 12:14].copy(), uv_max=st[k, 14:16].copy()))
     return ids, obstacles, on_floor
