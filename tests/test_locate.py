@@ -217,3 +217,24 @@ def test_immigrants_avoid_where_the_far_wall_was_sensed(rig):
     on_box = {a: sum(int(np.sum(_depth_errors(r, pair)[1] == 3)) for r in rs) for a, rs in runs.items()}
     assert tumbles[2.0] < 0.95 * tumbles[0.0]
     assert on_box[2.0] >= on_box[0.0]
+
+
+def test_repeated_texture_far_behind_is_not_matched_at_an_alias(rig):
+    # a checkerboard wall far behind the volume: at the coarsest level its squares blur, and a
+    # bacterium recruited next to the box can lock onto a repeat of the pattern at the box's
+    # disparity; the uniqueness test over the whole ray on a finer level rejects it
+    wall = Texture(kind="checker", scale_m=4.84, frequency=14, contrast=0.93, seed=3)
+    scene = box_scene(rig, box_z_m=2.2, box_x_m=0.1, box_size_m=(0.25, 0.6, 0.25), wall_z_m=9.46, wall_texture=wall)
+    pair = render_pair(scene, rig, preset="day", seed=2)
+
+    def bad_share(**kw):
+        bad = n = 0
+        for s in range(3):
+            res = qs.locate(pair.left, pair.right, rig, seed=s, **kw)
+            rel, _ = _depth_errors(res, pair)
+            bad += int(np.sum(rel > 0.05))
+            n += len(res)
+        return bad / max(n, 1)
+
+    assert bad_share() <= 0.02
+    assert bad_share(uniqueness_span_px=64) > 0.04  # a span that misses the repeat does not

@@ -97,11 +97,13 @@ class LocatorConfig:
     uniqueness : float
         Ratio test on the cost ``1 - similarity`` of the best and the second-best peak along
         the ray (lower is stricter).
-    uniqueness_span_px : int
+    uniqueness_span_px : int or None
         Before a point is reported, its ray is scanned again ``+-uniqueness_span_px`` (full
         resolution pixels) around its disparity on pyramid level 2 and must pass the
         uniqueness test there too, when the colony senses on a coarser level (3): that level
-        can alias a repeated texture into one clear peak. 0 turns it off.
+        can alias a repeated texture into one clear peak. ``None``: the whole ray (a checker
+        or stripes repeat with periods of tens of pixels, so a repeat may lie anywhere along
+        it). 0 turns it off.
     lr_tolerance_px : float
         Left-right consistency tolerance, pixels.
     consistency_px : int or None
@@ -159,7 +161,7 @@ class LocatorConfig:
     stop_fraction: float = 0.05
     min_similarity: float = 0.7
     uniqueness: float = 0.8
-    uniqueness_span_px: int = 64
+    uniqueness_span_px: int | None = None
     lr_tolerance_px: float = 1.0
     consistency_px: int | None = 6
     check_level: int = 1
@@ -188,7 +190,8 @@ class LocatorConfig:
         _int_in("quorum_threshold", self.quorum_threshold, 0, 100_000)
         _int_in("refine_radius_px", self.refine_radius_px, 1, 16)
         _int_in("tumble_tries", self.tumble_tries, 1, 1000)
-        _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
+        if self.uniqueness_span_px is not None:
+            _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
         _int_in("check_level", self.check_level, 0, 3)
         if self.consistency_px is not None:
             _int_in("consistency_px", self.consistency_px, 0, 32)

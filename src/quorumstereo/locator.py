@@ -96,7 +96,8 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         receptor_tol=float(config.receptor_tolerance_px), track_tol=float(config.track_tolerance_px),
         d_guard=float(d_guard), use_floor=bool(use_box and config.avoid_floor), floor_tol=float(config.floor_tolerance_m),
         floor_y=float(-rig.mount_height_m) if rig.mount_height_m is not None else 0.0,
-        p_recruit=float(config.recruit_share), unique_half=int(config.uniqueness_span_px) if levels > 0 else 0,
+        p_recruit=float(config.recruit_share), unique_half=(int(math.ceil(d_max - d_guard)) + 1 if config.uniqueness_span_px is None
+                                                           else int(config.uniqueness_span_px)) if levels > 0 else 0,
         floor_skip=2.0 if config.floor_skip_similarity is None else float(config.floor_skip_similarity),
         floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
         repel=float(config.barren_repulsion))
