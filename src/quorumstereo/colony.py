@@ -248,8 +248,8 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     dc = int(round(dk))
     urk = int(round(uk - dk))
     tol = (p.lr_tol + 0.5) / sc
-    lu = min(p.levels, 2)
-    if p.unique_half > 0 and lu < p.levels:
+    lu = min(p.levels - 1, 2)
+    if p.unique_half > 0 and lu >= 0:
         # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
         # the coarsest level aliased into one clear peak shows its repeats here
         su = 1 << lu

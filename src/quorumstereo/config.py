@@ -99,8 +99,8 @@ class LocatorConfig:
         the ray (lower is stricter).
     uniqueness_span_px : int or None
         Before a point is reported, its ray is scanned again ``+-uniqueness_span_px`` (full
-        resolution pixels) around its disparity on pyramid level 2 and must pass the
-        uniqueness test there too, when the colony senses on a coarser level (3): that level
+        resolution pixels) around its disparity one pyramid level finer than the coarsest
+        (at most level 2) and must pass the uniqueness test there too: the coarsest level
         can alias a repeated texture into one clear peak. ``None``: the whole ray (a checker
         or stripes repeat with periods of tens of pixels, so a repeat may lie anywhere along
         it). 0 turns it off.
