@@ -56,3 +56,21 @@ def test_empty_and_bad_options():
     assert ids.shape == (0,) and obs == []
     with pytest.raises(ValueError, match="min_points"):
         group_obstacles(np.zeros((1, 3)), np.zeros((1, 2)), np.zeros(1), min_points=0)
+
+
+def test_gathered_points_match_the_numpy_triangulation():
+    import quorumstereo as qs
+    from quorumstereo.colony import gather_reported, reported_indices
+    from quorumstereo.datasets import load_scene, shipped_scene_path
+
+    scene = load_scene(shipped_scene_path())
+    loc = qs.Locator(scene.rig)
+    res = loc.locate(scene.left, scene.right)
+    buf = loc._buffers
+    uv, disp, fit, pts, climb = gather_reported(buf, scene.rig.width, loc._params)
+    sel = reported_indices(buf, scene.rig.width)
+    np.testing.assert_array_equal(uv, np.stack([buf.bu[sel], buf.bv[sel]], axis=1))
+    np.testing.assert_array_equal(disp, buf.bd[sel])
+    np.testing.assert_array_equal(fit, np.clip(buf.bfit[sel], 0.0, 1.0))
+    np.testing.assert_allclose(pts, scene.rig.triangulate(uv, disp), rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(res.points, pts)
