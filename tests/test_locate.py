@@ -1,5 +1,6 @@
 """The locator on rendered pairs whose every depth is known."""
 
+import dataclasses
 import numpy as np
 import pytest
 
@@ -238,3 +239,36 @@ def test_repeated_texture_far_behind_is_not_matched_at_an_alias(rig):
 
     assert bad_share() <= 0.02
     assert bad_share(uniqueness_span_px=64) > 0.04  # a span that misses the repeat does not
+
+
+def test_plain_box_is_found_along_its_crease(rig):
+    # a plain box shows no texture but the crease between its two lit faces: the flat receptors
+    # across it are skipped, and pioneers there recruit along the crease
+    plain = Texture(kind="plain", color_bgr=(0.5, 0.6, 0.7))
+    scene = box_scene(rig, box_z_m=1.2, box_x_m=0.1, box_size_m=(0.4, 0.5, 0.4), wall_z_m=4.0, texture=plain)
+    scene = dataclasses.replace(scene, obstacles=(dataclasses.replace(scene.obstacles[0], yaw_deg=30.0),))
+    pair = render_pair(scene, rig, preset="day", seed=0)
+    res = qs.locate(pair.left, pair.right, rig, seed=0)
+    rel, label = _depth_errors(res, pair)
+    on_box = label == 3
+    assert on_box.sum() >= 10 and np.all(rel[on_box] <= 0.05)
+    near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
+    assert near and abs(near[0].nearest_distance - 1.2) / 1.2 <= 0.1
+    # every receptor must match on its own: the crease's points are rejected
+    strict = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=0.0)
+    assert np.sum(_depth_errors(strict, pair)[1] == 3) < 3
+
+
+def test_edge_direction_of_a_straight_edge():
+    from quorumstereo.colony import _edge_direction
+
+    img = np.zeros((40, 40), np.uint8)
+    img[:, 20:] = 200  # a vertical edge: it runs along v
+    out = np.zeros(4)
+    _edge_direction(img, 20, 20, out)
+    assert out[2] == pytest.approx(1.0) and abs(out[0]) < 1e-9 and abs(out[1]) == pytest.approx(1.0)
+    img = np.triu(np.full((40, 40), 200, np.uint8))  # a diagonal edge
+    _edge_direction(img, 20, 20, out)
+    assert out[2] > 0.9 and abs(abs(out[0]) - abs(out[1])) < 1e-6
+    _edge_direction(np.full((40, 40), 7, np.uint8), 20, 20, out)
+    assert out[2] == 0.0

@@ -53,6 +53,9 @@ STATE_SEEDED = 3  # during a run: carried over from the last frame, already at f
 BARREN_GRID = (24, 32)
 
 
+#: Coherence of the structure tensor above which a recruiting pioneer calls along its edge.
+EDGE_COHERENCE = 0.5
+
 #: Least cost ``1 - similarity`` in the uniqueness test.
 COST_FLOOR = 0.02
 
@@ -63,7 +66,7 @@ EngineParams = namedtuple("EngineParams", [
     "iterations", "settle", "h", "T", "p_quorum", "quorum_bonus",
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
-    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel",
+    "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
 ])
 
 # Indices into the stats vector.
@@ -287,21 +290,112 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     if off > 0:
         # receptors: the disparity must vary like a locally planar surface (a slanted floor
         # passes, a window astride a depth edge does not): opposite receptors' disparities
-        # average to the centre's
+        # average to the centre's. A pair whose two windows are both flat says nothing (a
+        # crease between two plain faces of a box, a thin pole): it is skipped, but one pair
+        # at least must speak; a single flat receptor (the plain side of a silhouette) fails
         floor_s = p.min_similarity - 0.2
-        dr0 = 0.0
-        for q in range(4):
-            du = off if q == 0 else (-off if q == 1 else 0)
-            dvv = off if q == 2 else (-off if q == 3 else 0)
-            dq, ok = _peak_sub(Lp, Rp, lev, uk + du, vk + dvv, dvk, dc, p.receptor_half, r, floor_s, p,
+        flat_var = p.flat_std * p.flat_std
+        n_pairs = 0
+        for pair in range(2):
+            du = off if pair == 0 else 0
+            dvv = off if pair == 1 else 0
+            if p.flat_std > 0.0 and (_window_var(Lp[lev], uk + du, vk + dvv, r) < flat_var
+                                     and _window_var(Lp[lev], uk - du, vk - dvv, r) < flat_var):
+                continue
+            d1, ok = _peak_sub(Lp, Rp, lev, uk + du, vk + dvv, dvk, dc, p.receptor_half, r, floor_s, p,
                                scratch, acc, stats)
             if not ok:
                 return False, conf
-            if q % 2 == 0:
-                dr0 = dq
-            elif abs(dr0 + dq - 2.0 * dk) > 2.0 * p.receptor_tol:
+            d2, ok = _peak_sub(Lp, Rp, lev, uk - du, vk - dvv, dvk, dc, p.receptor_half, r, floor_s, p,
+                               scratch, acc, stats)
+            if not ok or abs(d1 + d2 - 2.0 * dk) > 2.0 * p.receptor_tol:
                 return False, conf
+            n_pairs += 1
+        if n_pairs == 0:
+            return False, conf
     return True, conf
+
+
+@njit(cache=True, nogil=True)
+def _edge_direction(L0, u, v, out):
+    """Direction along the edge at ``(u, v)`` and its coherence, from the 5x5 structure tensor.
+
+    Writes ``(e_u, e_v, coherence)`` into ``out[0:3]``: the unit vector perpendicular to the
+    dominant gradient, and ``((l1 - l2) / (l1 + l2))^2`` of the tensor's eigenvalues (1 on a
+    straight edge, 0 where gradients point every way or there are none).
+    """
+    H, W = L0.shape
+    out[0] = 1.0
+    out[1] = 0.0
+    out[2] = 0.0
+    if u < 3 or v < 3 or u > W - 4 or v > H - 4:
+        return
+    jxx = 0.0
+    jyy = 0.0
+    jxy = 0.0
+    for j in range(-2, 3):
+        for i in range(-2, 3):
+            a = float(L0[v + j - 1, u + i - 1])
+            b = float(L0[v + j - 1, u + i])
+            c = float(L0[v + j - 1, u + i + 1])
+            d = float(L0[v + j, u + i - 1])
+            f = float(L0[v + j, u + i + 1])
+            g = float(L0[v + j + 1, u + i - 1])
+            h = float(L0[v + j + 1, u + i])
+            k = float(L0[v + j + 1, u + i + 1])
+            gx = (c + 2.0 * f + k) - (a + 2.0 * d + g)
+            gy = (g + 2.0 * h + k) - (a + 2.0 * b + c)
+            jxx += gx * gx
+            jyy += gy * gy
+            jxy += gx * gy
+    tr = jxx + jyy
+    if tr <= 1e-9:
+        return
+    diff = math.sqrt((jxx - jyy) ** 2 + 4.0 * jxy * jxy)
+    out[2] = (diff / tr) ** 2
+    # dominant gradient direction: angle 0.5 atan2(2 jxy, jxx - jyy); the edge runs across it
+    th = 0.5 * math.atan2(2.0 * jxy, jxx - jyy)
+    out[0] = -math.sin(th)
+    out[1] = math.cos(th)
+
+
+@njit(cache=True, nogil=True)
+def _lone_edge(L0, u, v, p, out):
+    """Whether ``(u, v)`` lies on a straight edge with flat image on both sides of it.
+
+    The edge direction goes to ``out[0:2]`` (see :func:`_edge_direction`); the two windows
+    ``consistency_px`` across the edge must be flat (standard deviation below ``flat_std``).
+    """
+    ui = int(round(u))
+    vi = int(round(v))
+    _edge_direction(L0, ui, vi, out)
+    if not p.edge_recruit or p.flat_std <= 0.0 or out[2] < EDGE_COHERENCE:
+        return False
+    nu = -out[1]  # across the edge
+    nv = out[0]
+    off = float(p.consistency_px)
+    fv = p.flat_std * p.flat_std
+    r = p.r_coarse
+    return (_window_var(L0, int(round(ui + off * nu)), int(round(vi + off * nv)), r) < fv
+            and _window_var(L0, int(round(ui - off * nu)), int(round(vi - off * nv)), r) < fv)
+
+
+@njit(cache=True, nogil=True)
+def _window_var(L, u, v, r):
+    """Variance of the ``(2r+1)^2`` window of ``L`` at ``(u, v)`` (grey levels squared; 0 outside)."""
+    H, W = L.shape
+    if u - r < 0 or v - r < 0 or u + r >= W or v + r >= H:
+        return 0.0
+    s = 0.0
+    s2 = 0.0
+    for j in range(-r, r + 1):
+        row = L[v + j]
+        for i in range(-r, r + 1):
+            a = float(row[u + i])
+            s += a
+            s2 += a * a
+    n = float((2 * r + 1) * (2 * r + 1))
+    return max(s2 / n - (s / n) ** 2, 0.0)
 
 
 @njit(cache=True, nogil=True)
@@ -586,6 +680,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             x = np.random.random()
             kk = -1
             rad_px = 0.0
+            along = False
             if x < p.p_quorum:
                 if n_quorum > 0:
                     # towards a large group (the paper's quorum attraction)
@@ -602,9 +697,17 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             elif x < p.p_quorum + p.p_recruit and total > 0.0:
                 kk = _pick(cum, m, np.random.random() * total)
                 rad_px = max(2.0 * p.r_fine, 0.25 * p.h * p.fx / work[kk, 2])
+                # a pioneer on a lone edge between flat regions (a crease between plain faces,
+                # a pole before a plain wall) calls along it: there is no texture around it
+                along = _lone_edge(Lp[0], bu[kk], bv[kk], p, tmp4)
             if kk >= 0 and kk != i:
-                nu = bu[kk] + (2.0 * np.random.random() - 1.0) * rad_px
-                nv = bv[kk] + (2.0 * np.random.random() - 1.0) * rad_px
+                if along:
+                    t = (2.0 * np.random.random() - 1.0) * rad_px
+                    nu = bu[kk] + t * tmp4[0] + (2.0 * np.random.random() - 1.0)
+                    nv = bv[kk] + t * tmp4[1] + (2.0 * np.random.random() - 1.0)
+                else:
+                    nu = bu[kk] + (2.0 * np.random.random() - 1.0) * rad_px
+                    nv = bv[kk] + (2.0 * np.random.random() - 1.0) * rad_px
                 if margin <= nu <= W - 1 - margin and margin <= nv <= H - 1 - margin:
                     g = _sobel_texture(Lp[0], int(round(nu)), int(round(nv)))
                     dlo, dhi = _ray_d_range(nu, nv, p)

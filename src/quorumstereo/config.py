@@ -67,6 +67,10 @@ class LocatorConfig:
         Probability that it answers a settled bacterium's call instead, chosen with weight
         ``1 / (1 + neighbours)`` so that pioneers on small obstacles recruit; otherwise it
         tumbles to a random place (immigration).
+    edge_recruitment : bool
+        A recruiting pioneer on a lone straight edge between flat regions (a crease between
+        two plain faces of a box, a pole before a plain wall) calls recruits along the edge,
+        where the only texture is, instead of anywhere around it.
     avoid_floor : bool
         In robot mode (mount height known), a bacterium resting on the floor counts as slow
         and moves on: the floor is no obstacle, so the colony gathers on what is.
@@ -112,6 +116,11 @@ class LocatorConfig:
     receptor_tolerance_px : float
         How far (pixels of the check level) the mean of two opposite receptors' disparities
         may lie from the centre's.
+    flat_receptor_std : float
+        A pair of opposite receptors whose windows both have a standard deviation below this
+        (grey levels, on the check level) is skipped: flat on both sides, as across a crease
+        between two plain faces or a thin pole, it can say nothing about planarity. The other
+        pair must then pass. 0: every receptor must find its own match.
     track_tolerance_px : float
         In a stream, a carried-over bacterium whose climb ends within this many pixels of its
         predicted disparity, still matching, keeps its point without the left-right and
@@ -154,6 +163,8 @@ class LocatorConfig:
     avoid_floor: bool = True
     floor_skip_similarity: float | None = 0.8
     barren_repulsion: float = 2.0
+    flat_receptor_std: float = 3.0
+    edge_recruitment: bool = True
     quorum_bonus: float = 0.25
     immigration: float = 0.3
     refine_radius_px: int = 2
@@ -202,7 +213,7 @@ class LocatorConfig:
         for name in ("volume_width_m", "volume_height_m", "quorum_radius_m", "link_radius_m", "texture_scale"):
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
-                     "barren_repulsion",
+                     "barren_repulsion", "flat_receptor_std",
                      "receptor_tolerance_px", "track_tolerance_px"):
             _non_negative(name, getattr(self, name))
         for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration"):
