@@ -2191,11 +2191,16 @@ def _how_good_md(doc, rep, findings, studies, plots, out_md, seed, n_day, n_nigh
         lines += [f"### {p} ({sp['scenes']} scenes)", "", format_summary_markdown(sp, details=False)]
     if rep.targets:
         lines += ["## Targets", "", _targets_md(rep.targets)] + _target_sentences(rep.targets) + [""]
-        ft = s["methods"].get("bacteria", {}).get("found_by_texture")
-        if ft:
-            lines += ["Obstacles found by the bacteria, by texture of the box: " + ", ".join(
-                f"{k} {v['found']}/{v['eligible']}" for k, v in ft.items()) + " (a plain box offers no texture to "
-                "any passive stereo method).", ""]
+        by_tex = {m: ms.get("found_by_texture") for m, ms in s["methods"].items() if ms.get("found_by_texture")}
+        if by_tex:
+            kinds = sorted({k for ft in by_tex.values() for k in ft})
+            lines += ["Obstacles found, by texture of the box (a plain box shows no texture but its edges and the "
+                      "crease between its faces):", "",
+                      "| method | " + " | ".join(kinds) + " |", "|---|" + "---:|" * len(kinds)]
+            for m, ft in by_tex.items():
+                cells = [f"{ft[k]['found']}/{ft[k]['eligible']}" if k in ft else "-" for k in kinds]
+                lines.append(f"| {METHOD_NAMES.get(m, m)} | " + " | ".join(cells) + " |")
+            lines.append("")
     f4 = doc["figure4"]
     lines += ["## The paper's Figure 4", ""]
     if "figure4.png" in plots:
