@@ -242,21 +242,25 @@ def test_repeated_texture_far_behind_is_not_matched_at_an_alias(rig):
 
 
 def test_plain_box_is_found_along_its_crease(rig):
-    # a plain box shows no texture but the crease between its two lit faces: the flat receptors
-    # across it are skipped, and pioneers there recruit along the crease
+    # a plain box shows no texture but the crease between its two lit faces: with
+    # flat_receptor_std the flat receptors across it are skipped, and pioneers there recruit
+    # along the crease
     plain = Texture(kind="plain", color_bgr=(0.5, 0.6, 0.7))
     scene = box_scene(rig, box_z_m=1.2, box_x_m=0.1, box_size_m=(0.4, 0.5, 0.4), wall_z_m=4.0, texture=plain)
     scene = dataclasses.replace(scene, obstacles=(dataclasses.replace(scene.obstacles[0], yaw_deg=30.0),))
     pair = render_pair(scene, rig, preset="day", seed=0)
-    res = qs.locate(pair.left, pair.right, rig, seed=0)
+    res = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0)
     rel, label = _depth_errors(res, pair)
     on_box = label == 3
     assert on_box.sum() >= 10 and np.all(rel[on_box] <= 0.05)
     near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
     assert near and abs(near[0].nearest_distance - 1.2) / 1.2 <= 0.1
-    # every receptor must match on its own: the crease's points are rejected
-    strict = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=0.0)
+    # by default every receptor must match on its own: the crease's points are rejected
+    strict = qs.locate(pair.left, pair.right, rig, seed=0)
     assert np.sum(_depth_errors(strict, pair)[1] == 3) < 3
+    # without recruitment along the crease, fewer points gather there
+    lone = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, edge_recruitment=False)
+    assert np.sum(_depth_errors(lone, pair)[1] == 3) < on_box.sum()
 
 
 def test_edge_direction_of_a_straight_edge():

@@ -68,9 +68,10 @@ class LocatorConfig:
         ``1 / (1 + neighbours)`` so that pioneers on small obstacles recruit; otherwise it
         tumbles to a random place (immigration).
     edge_recruitment : bool
-        A recruiting pioneer on a lone straight edge between flat regions (a crease between
-        two plain faces of a box, a pole before a plain wall) calls recruits along the edge,
-        where the only texture is, instead of anywhere around it.
+        With ``flat_receptor_std > 0`` (it defines "flat"), a recruiting pioneer on a lone
+        straight edge between flat regions (a crease between two plain faces of a box, a pole
+        before a plain wall) calls recruits along the edge, where the only texture is,
+        instead of anywhere around it.
     avoid_floor : bool
         In robot mode (mount height known), a bacterium resting on the floor counts as slow
         and moves on: the floor is no obstacle, so the colony gathers on what is.
@@ -120,7 +121,11 @@ class LocatorConfig:
         A pair of opposite receptors whose windows both have a standard deviation below this
         (grey levels, on the check level) is skipped: flat on both sides, as across a crease
         between two plain faces or a thin pole, it can say nothing about planarity. The other
-        pair must then pass. 0: every receptor must find its own match.
+        pair must then pass. 0 (the default): every receptor must find its own match. About
+        3 finds plain boxes by their creases (with ``edge_recruitment``: on 60 rendered dev
+        scenes, 75 of 98 boxes found instead of 66) but also accepts points astride a
+        silhouette between two flat regions, at the nearer surface's depth up to a window
+        away from its edge (acc5 0.984 instead of 0.990 there, and lower on other sets).
     track_tolerance_px : float
         In a stream, a carried-over bacterium whose climb ends within this many pixels of its
         predicted disparity, still matching, keeps its point without the left-right and
@@ -163,7 +168,7 @@ class LocatorConfig:
     avoid_floor: bool = True
     floor_skip_similarity: float | None = 0.8
     barren_repulsion: float = 2.0
-    flat_receptor_std: float = 3.0
+    flat_receptor_std: float = 0.0
     edge_recruitment: bool = True
     quorum_bonus: float = 0.25
     immigration: float = 0.3
