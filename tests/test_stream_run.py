@@ -1,5 +1,6 @@
 """The run command: JSON lines, recording and replay, video, PLY, MCAP, signals, failing cameras."""
 
+import io
 import json
 import os
 import signal
@@ -287,3 +288,34 @@ def test_bench_stream_reports_medians():
     json.dumps(r, allow_nan=False)
     with pytest.raises(ValueError, match="no steady-state frames"):
         bench_stream(frames, spec.rig, warmup=10)
+
+
+def test_bench_stream_scores_the_tracks_against_the_truth(tmp_path):
+    spec = make_sequence("approach", rig=qs.StereoRig.seed().scaled(160, 120), frames=4)
+    frames, truths = [], []
+    for p, t in spec.frames():
+        frames.append((p.left, p.right, t.t_ns, None))
+        truths.append(t)
+    r = bench_stream(frames, spec.rig, warmup=1, repeats=1, truths=truths)
+    sc = r["tracking"]
+    assert sc["frames"] == 4 and set(sc["latency_frames"]) <= {"0"}
+    assert {"id_persistence", "distance_error_median", "matched_lost", "latency_censored"} <= set(sc)
+    json.dumps(r, allow_nan=False)
+    with pytest.raises(ValueError, match="truths: one per frame"):
+        bench_stream(frames, spec.rig, warmup=1, truths=truths[:2])
+
+
+def test_command_bench_stream_several_sequences(tmp_path):
+    from quorumstereo.stream import command_bench_stream
+
+    out, err = io.StringIO(), io.StringIO()
+    path = tmp_path / "b.json"
+    assert command_bench_stream(sequence="approach,appear", frames=3, size=(160, 120), warmup=1, repeats=1,
+                                json_out=str(path), stdout=out, stderr=err) == 0
+    text = out.getvalue()
+    assert text.count("| id persistence |") == 2 and "tracking, appear (seed 1" in text
+    doc = json.loads(path.read_text())
+    assert [d["sequence"] for d in doc["sequences"]] == ["approach", "appear"]
+    assert all("tracking" in d for d in doc["sequences"])
+    with pytest.raises(ValueError, match="unknown sequence nope; choices: approach"):
+        command_bench_stream(sequence="approach,nope", frames=3, size=(160, 120), stdout=out, stderr=err)

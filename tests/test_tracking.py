@@ -2,6 +2,7 @@
 
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -11,7 +12,8 @@ from quorumstereo.locator import search_volume
 from quorumstereo.obstacles import group_obstacles
 from quorumstereo.result import LocateResult
 from quorumstereo.sequences import FrameTruth, ObstacleState, make_sequence
-from quorumstereo.tracking import ObstacleTracker, TrackerConfig, match_tracks_to_truth, score_tracking
+from quorumstereo.tracking import (ObstacleTracker, TrackerConfig, match_tracks_to_truth, score_tracking,
+                                  share_in_view)
 from quorumstereo.worldmap import pose_matrix
 
 RIG = qs.StereoRig.seed().scaled(320, 240)
@@ -236,3 +238,145 @@ def test_tracks_an_approaching_box_on_a_rendered_sequence():
     assert sc.velocity_error_median <= 0.1
     last = frames[-1][0][0]
     assert last.velocity_world[2] == pytest.approx(-0.5, abs=0.1)
+
+
+# ---------------------------------------------------------------------- out of view, cut by a border
+def _face_points(rng, x0, x1, z, n=60, floor_y=-0.5):
+    """Points on a vertical face ``x0..x1`` at depth ``z`` standing on the floor (world frame)."""
+    return np.stack([rng.uniform(x0, x1, n), rng.uniform(floor_y + 0.1, floor_y + 0.5, n), np.full(n, z)], axis=1)
+
+
+def _matchable(points_rig, margin=12):
+    """The points a colony could match: inside both images by ``margin`` pixels."""
+    uv, d = RIG.project(points_rig)
+    ok = ((points_rig[:, 2] > 0.3) & (uv[:, 0] - d >= margin) & (uv[:, 0] <= RIG.width - 1 - margin)
+          & (uv[:, 1] >= margin) & (uv[:, 1] <= RIG.height - 1 - margin))
+    return points_rig[ok]
+
+
+def _turn_past_box(cfg, frames=45, extra=None):
+    """The rig turns right at 0.36 rad/s; a box standing 1.6 m ahead on the left slides out
+    of the stereo view at its left border (the right image's left edge) by frame 13."""
+    rng = np.random.default_rng(11)
+    trk = ObstacleTracker(cfg)
+    out = []
+    for k in range(frames):
+        T = pose_matrix(0.0, 0.0, 0.012 * k)
+        pw = _face_points(rng, -0.8, -0.4, 1.6)
+        if extra is not None and k >= extra[0]:
+            pw = np.vstack([pw, _face_points(rng, *extra[1])])
+        vis = _matchable((pw - T[:3, 3]) @ T[:3, :3])
+        tracks = trk.update(fake_result(vis if len(vis) >= 3 else np.zeros((0, 3))), k * DT_NS, T_world_rig=T)
+        out.append((len(vis), tracks))
+    return trk, out
+
+
+def test_an_obstacle_that_slides_out_of_the_view_coasts_with_its_id():
+    trk, out = _turn_past_box(TrackerConfig(max_misses=3, max_misses_out_of_view=15))
+    last_seen = max(k for k, (n, tr) in enumerate(out) if tr and tr[0].state == "confirmed")
+    assert 10 <= last_seen <= 14 and out[last_seen][1][0].truncated
+    coasting = [tr for n, tr in out[last_seen + 1:last_seen + 16]]
+    # more frames than max_misses: a miss out of view is no miss
+    assert all(len(tr) == 1 and tr[0].id == 0 and tr[0].state == "lost" and not tr[0].in_view for tr in coasting)
+    assert all(tr == [] for n, tr in out[last_seen + 16:])  # then dropped
+    # placed by its edge away from the border, not by the sliver's sliding median: it stays
+    # where the box stands (median x -0.6 m, front 1.6 m) and does not drift off
+    for tr in coasting:
+        assert abs(tr[0].front_world[0] - (-0.6)) < 0.1 and abs(tr[0].front_world[2] - 1.6) < 0.05
+    assert coasting[-1][0].speed < 0.15
+    assert trk.ids_issued == 1
+    d = coasting[0][0].to_dict()
+    assert d["in_view"] is False and json.dumps(d, allow_nan=False)
+
+
+def test_a_coasting_track_does_not_take_a_new_obstacle_elsewhere():
+    """A box put down 1.1 m to the right of where a long-coasting track is predicted gets its
+    own id: the gate stops at ``gate_max_m`` however wide the prediction has grown (here made
+    wide fast by a large acceleration noise)."""
+    def run(gate_max_m):
+        cfg = TrackerConfig(max_misses_out_of_view=30, accel_sigma_mps2=3.0, gate_max_m=gate_max_m)
+        return _turn_past_box(cfg, frames=34, extra=(28, (0.4, 0.7, 1.6)))[1]
+
+    out = run(1.0)
+    assert {t.id for n, tr in out[28:] for t in tr} == {0, 1}
+    new = [t for t in out[-1][1] if t.id == 1][0]
+    assert new.state == "confirmed" and abs(new.front_world[0] - 0.55) < 0.1
+    old = [t for t in out[-1][1] if t.id == 0][0]
+    assert old.state == "lost" and not old.in_view and abs(old.front_world[0] - (-0.6)) < 0.15
+    hijacked = run(100.0)  # without the cap the old track takes the new box
+    assert {t.id for n, tr in hijacked[28:] for t in tr} == {0}
+
+
+def test_an_obstacle_taken_away_in_the_middle_of_the_view_is_dropped():
+    rng = np.random.default_rng(12)
+    trk = ObstacleTracker(TrackerConfig(max_misses=3, max_misses_out_of_view=30))
+    for k in range(5):
+        trk.update(fake_result(box_points(rng, (0.0, 1.5))), k * DT_NS)
+    empty = fake_result(np.zeros((0, 3)))
+    states = [[(t.state, t.in_view) for t in trk.update(empty, k * DT_NS)] for k in range(5, 10)]
+    assert states == [[("lost", True)]] * 3 + [[], []]  # in view, so each frame is a miss
+
+
+def test_share_in_view_by_construction():
+    vol = search_volume(RIG, qs.LocatorConfig())
+    ahead = np.array([[0.0, -0.2, 1.5], [0.1, -0.3, 2.0]])
+    assert share_in_view(ahead, RIG, vol, margin_px=10) == 1.0
+    behind = np.array([[0.0, -0.2, -1.0]])
+    assert share_in_view(behind, RIG) == 0.0
+    # the right camera sees x = 0.14 - z * (cx1 / fx) at its left edge: a point just left of it
+    z = 1.5
+    x_edge = 0.5 * RIG.baseline_m - RIG.cx1 * z / RIG.fx
+    assert share_in_view(np.array([[x_edge - 0.05, -0.2, z]]), RIG) == 0.0
+    assert share_in_view(np.array([[x_edge + 0.05, -0.2, z]]), RIG) == 1.0
+    far = np.array([[0.0, -0.2, vol.z_m[1] + 0.5]])
+    assert share_in_view(far, RIG) == 1.0 and share_in_view(far, RIG, vol) == 0.0
+    assert share_in_view(np.vstack([ahead, behind, far]), RIG, vol) == pytest.approx(0.5)
+    assert share_in_view(np.zeros((0, 3)), RIG) == 0.0
+
+
+def test_score_censors_an_obstacle_that_appears_at_the_end_and_counts_coasting():
+    from quorumstereo.tracking import Track
+
+    def tr(i, state, z):
+        return Track(id=i, state=state, nearest_distance=z, nearest_distance_measured=z,
+                     front_rig=np.array([0.0, 0.0, z]), front_world=None, centroid_rig=np.array([0.0, -0.2, z + 0.1]),
+                     centroid_world=None, velocity_world=np.zeros(3), velocity_sigma=1.0, frame="rig",
+                     bbox_min=np.zeros(3), bbox_max=np.zeros(3), n_points=10, age=1, hits=1, misses=0,
+                     first_seen_ns=0, last_seen_ns=0)
+
+    frames = []
+    for k in range(10):
+        truth = _truth(k, 1.5)
+        if k == 9:  # a second obstacle, 1.2 m ahead, visible in the last frame only
+            o = _truth(k, 1.2, oid=1).obstacles[0]
+            truth = FrameTruth(index=k, t_ns=truth.t_ns, T_world_rig=truth.T_world_rig,
+                               rig_velocity_world=truth.rig_velocity_world, rig_yaw_rate_rad_s=0.0,
+                               obstacles=truth.obstacles + (replace(o, bbox_min_rig=(0.8, -0.5, 1.2),
+                                                                    bbox_max_rig=(1.2, 0.0, 1.6)),))
+        state = "lost" if k in (4, 5) else "confirmed"
+        tracks = [tr(0, state, 1.5)] if k >= 1 else []
+        if k >= 7:
+            tracks.append(tr(7, "lost", 2.5))  # coasting where nothing is
+        frames.append((tracks, truth))
+    sc = score_tracking(frames, min_pixels=100)
+    assert sc.latency_frames == {0: 2, 1: None} and sc.latency_censored == [1]
+    assert sc.never_found == 1 and sc.latency_near_max == 2  # the censored obstacle does not count
+    assert sc.matched == 9 and sc.matched_lost == 2 and sc.lost_unmatched == 3
+    assert sc.per_obstacle[0]["matched_lost"] == 2 and sc.per_obstacle[0]["matched_frames"] == 9
+    strict = score_tracking(frames, min_pixels=100, censor_frames=0)
+    assert strict.latency_censored == [] and strict.latency_near_max is None
+
+
+def test_a_few_points_on_another_face_are_not_taken_for_motion():
+    """A standing box seen whole for 20 frames, then only 3 points on its side, 0.15 m deeper
+    (its front slid out of the view): the track neither jumps back nor picks up a velocity."""
+    rng = np.random.default_rng(13)
+    trk = ObstacleTracker()
+    for k in range(20):
+        tracks = trk.update(fake_result(box_points(rng, (0.0, 1.7), n=80)), k * DT_NS)
+    for k in range(20, 26):
+        side = np.column_stack([np.full(3, 0.2), rng.uniform(-0.4, 0.0, 3), rng.uniform(1.62, 1.68, 3)])
+        tracks = trk.update(fake_result(side), k * DT_NS)
+        assert [t.id for t in tracks] == [0] and tracks[0].state == "confirmed"
+        assert tracks[0].nearest_distance == pytest.approx(1.5, abs=0.05)
+        assert tracks[0].speed < 0.15

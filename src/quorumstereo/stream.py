@@ -45,7 +45,7 @@ import numpy as np
 from .result import json_ready
 
 __all__ = ["StreamProcessor", "FrameOutput", "command_run", "command_bench_stream", "bench_stream",
-           "strip_timing"]
+           "strip_timing", "TRACKING_TARGETS"]
 
 EXIT_OK = 0
 EXIT_BAD_INPUT = 2
@@ -488,7 +488,7 @@ def command_run(source, *, calib: str | None = None, jsonl: str | None = None, r
 
 # ---------------------------------------------------------------------- bench --stream
 def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1, track: bool = True,
-                 block_size: int = 15, num_disparities: int = 256, progress=None) -> dict:
+                 block_size: int = 15, num_disparities: int = 256, progress=None, truths=None) -> dict:
     """Time the stream (locator update, tracker, map) against StereoBM on the same frames.
 
     Single-threaded (``cv2.setNumThreads(1)``), the methods interleaved frame by frame (their
@@ -499,12 +499,17 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     ----------
     frames : sequence of (left, right, t_ns, T_world_rig or None)
     rig : StereoRig
+    truths : sequence of FrameTruth, optional
+        The frames' ground truth (:mod:`quorumstereo.sequences`): the tracks of the first pass
+        are scored against it (:func:`quorumstereo.tracking.score_tracking`, every frame,
+        warm-up included: a new obstacle is found, or not, from the first frame on).
 
     Returns
     -------
     dict
         Medians (ms) of ``locate``, ``track_and_map``, ``stream`` (their sum, frame by frame) and
-        ``stereo_bm``, the ratio ``bm_over_stream`` and the sample counts.
+        ``stereo_bm``, the ratio ``bm_over_stream`` and the sample counts; with ``truths``,
+        ``tracking`` (:meth:`TrackingScore.to_dict`).
     """
     import cv2
 
@@ -521,8 +526,11 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
         gr = cv2.cvtColor(right, cv2.COLOR_BGR2GRAY) if right.ndim == 3 else right
         return bm.compute(gl, gr)
 
+    if truths is not None and (not track or len(truths) != len(frames)):
+        raise ValueError(f"truths: one per frame and track=True needed; got {len(truths)} for {len(frames)} frames")
     loc = Locator(rig, config or LocatorConfig())
     t_loc, t_trk, t_bm, t_all, pts = [], [], [], [], []
+    scored: list = []
     for rep in range(int(repeats)):
         loc.reset()
         trk = ObstacleTracker()
@@ -534,7 +542,9 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
                 res = loc.update(left, right, t_ns, T_world_rig=T)
                 b = time.perf_counter()
                 if track:
-                    trk.update(res, t_ns, T_world_rig=T)
+                    tracks = trk.update(res, t_ns, T_world_rig=T)
+                    if truths is not None and rep == 0:
+                        scored.append((tracks, truths[k]))
                     if T is not None and rig.mount_height_m is not None:
                         if omap is None:
                             omap = LocalObstacleMap()
@@ -573,7 +583,43 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     out["bm_over_locate"] = out["stereo_bm_ms"] / out["locate_ms"] if out["locate_ms"] > 0 else None
     out["target_ratio"] = 30.0
     out["meets_target"] = bool(out["bm_over_stream"] is not None and out["bm_over_stream"] >= 30.0)
+    if truths is not None:
+        from .tracking import score_tracking
+
+        out["tracking"] = score_tracking(scored, image_size=(rig.width, rig.height)).to_dict()
     return out
+
+
+#: Targets of issue 4 for the tracking figures of ``bench --stream``.
+TRACKING_TARGETS = {"latency_near_max": 3, "id_persistence": 0.95, "distance_error_median": 0.02,
+                    "velocity_error_median": 0.1}
+
+
+def _tracking_lines(sc: dict) -> list[str]:
+    """The tracking figures of one sequence as markdown table rows."""
+    def f(x, fmt):
+        return "n/a" if x is None else format(x, fmt)
+
+    lat = ", ".join(f"{k}: {'never' if v is None else v}" for k, v in sorted(sc["latency_frames"].items()))
+    if sc["latency_censored"]:
+        lat += f" (censored: {', '.join(str(i) for i in sc['latency_censored'])})"
+    share_lost = sc["matched_lost"] / sc["matched"] if sc["matched"] else None
+    t = TRACKING_TARGETS
+    return [
+        f"| new obstacle within 2 m found after (frames, worst) | {f(sc['latency_near_max'], 'd')} | "
+        f"<= {t['latency_near_max']} |",
+        f"| frames until found, per obstacle | {lat or 'none visible'} | |",
+        f"| id persistence | {f(sc['id_persistence'], '.3f')} ({sc['id_switches']} switches) | "
+        f">= {t['id_persistence']} |",
+        f"| matched (obstacle, frame) pairs / visible | {sc['matched']} / {sc['visible']} "
+        f"(coasting: {f(share_lost, '.0%')}) | |",
+        f"| median nearest-distance error | {f(sc['distance_error_median'], '.2%')} | "
+        f"<= {t['distance_error_median']:.0%} |",
+        f"| median velocity error (m/s; {f(sc['velocity_scored_share'], '.0%')} of pairs settled) | "
+        f"{f(sc['velocity_error_median'], '.3f')} (max {f(sc['velocity_error_max'], '.3f')}) | "
+        f"<= {t['velocity_error_median']} |",
+        f"| false track-frames | {f(sc['false_track_share'], '.1%')} | |",
+    ]
 
 
 def command_bench_stream(*, sequence: str = "approach", frames: int = 60, size: tuple[int, int] = (800, 600),
@@ -581,33 +627,57 @@ def command_bench_stream(*, sequence: str = "approach", frames: int = 60, size: 
                          seed: int = 1, poses: bool | None = None, stdout=None, stderr=None) -> int:
     """``quorumstereo bench --stream``: ms per frame in steady state against StereoBM (256
     disparities, 15x15), single-threaded, medians, interleaved, on a rendered sequence of the
-    paper's rig (:meth:`StereoRig.seed`, scaled to ``size``).
+    paper's rig (:meth:`StereoRig.seed`, scaled to ``size``), and the tracking figures of the
+    issue's targets against the sequence's ground truth (:func:`bench_stream` with ``truths``).
 
+    ``sequence``: a name of :data:`quorumstereo.sequences.SEQUENCES`, several separated by
+    commas, or ``all``; the JSON file holds one result, or ``{"sequences": [...]}`` for several.
     ``poses``: feed the rig's poses to the stream (default: for sequences where the robot moves).
     """
+    from .rig import atomic_write_text
+    from .sequences import SEQUENCES
+
+    names = list(SEQUENCES) if sequence == "all" else [n.strip() for n in str(sequence).split(",") if n.strip()]
+    bad = [n for n in names if n not in SEQUENCES]
+    if bad or not names:
+        raise ValueError(f"unknown sequence {', '.join(bad) or repr(sequence)}; choices: {', '.join(SEQUENCES)}, all")
+    out_fh = stdout or sys.stdout
+    results = []
+    for k, name in enumerate(names):
+        if k:
+            print("", file=out_fh)
+        results.append(_bench_one_sequence(name, frames=frames, size=size, warmup=warmup, repeats=repeats,
+                                           config=config, seed=seed, poses=poses, out_fh=out_fh,
+                                           err=stderr or sys.stderr))
+    if json_out:
+        doc = results[0] if len(results) == 1 else {"sequences": results}
+        atomic_write_text(json_out, json.dumps(_clean(doc), indent=1, allow_nan=False) + "\n")
+    return EXIT_OK
+
+
+def _bench_one_sequence(sequence: str, *, frames, size, warmup, repeats, config, seed, poses, out_fh, err) -> dict:
     import datetime
 
     from .bench import machine_description
-    from .rig import StereoRig, atomic_write_text
+    from .rig import StereoRig
     from .sequences import make_sequence
 
-    out_fh = stdout or sys.stdout
-    err = stderr or sys.stderr
     rig = StereoRig.seed()
     if tuple(size) != (rig.width, rig.height):
         rig = rig.scaled(int(size[0]), int(size[1]))
     spec = make_sequence(sequence, rig=rig, frames=int(frames), seed=int(seed))
     use_pose = (spec.robot.speed_mps != 0 or spec.robot.yaw_rate_rad_s != 0) if poses is None else bool(poses)
-    seq = []
+    seq, truths = [], []
     t0 = time.monotonic()
     for pair, truth in spec.frames():
         seq.append((pair.left, pair.right, truth.t_ns, truth.T_world_rig if use_pose else None))
+        truths.append(truth)
         if truth.index % 10 == 9:
             print(f"  rendered {truth.index + 1}/{spec.n_frames} frames ({time.monotonic() - t0:.0f} s)",
                   file=err, flush=True)
-    r = bench_stream(seq, rig, config=config, warmup=warmup, repeats=repeats)
-    r.update({"sequence": sequence, "date": datetime.date.today().isoformat(), "machine": machine_description(),
-              "poses": use_pose})
+    r = bench_stream(seq, rig, config=config, warmup=warmup, repeats=repeats, truths=truths)
+    r.update({"sequence": sequence, "seed": int(seed), "date": datetime.date.today().isoformat(),
+              "machine": machine_description(), "poses": use_pose})
     print(f"quorumstereo bench --stream, {r['date']}, {r['machine']}, single-threaded, "
           f"sequence {sequence} ({r['size']}, {r['frames']} frames, first {warmup} of each of {repeats} passes "
           f"skipped: {r['samples']} samples), medians", file=out_fh)
@@ -622,7 +692,14 @@ def command_bench_stream(*, sequence: str = "approach", frames: int = 60, size: 
     print("", file=out_fh)
     print(f"target: StereoBM / stream >= 30: {'met' if r['meets_target'] else 'not met'} "
           f"({r['bm_over_stream']:.1f}); median {r['median_points']:.0f} points per frame", file=out_fh)
+    print("", file=out_fh)
+    print(f"tracking, {sequence} (seed {seed}, every frame of the first pass, "
+          f"{'world' if use_pose else 'rig'} frame; obstacles visible with >= 0.3% of the image seen by both "
+          "cameras, nearest visible point 0.3-3 m):", file=out_fh)
+    print("", file=out_fh)
+    print("| figure | value | target |", file=out_fh)
+    print("|---|---|---|", file=out_fh)
+    for line in _tracking_lines(r["tracking"]):
+        print(line, file=out_fh)
     out_fh.flush()
-    if json_out:
-        atomic_write_text(json_out, json.dumps(_clean(r), indent=1, allow_nan=False) + "\n")
-    return EXIT_OK
+    return r

@@ -16,7 +16,30 @@ keeps a track per physical obstacle:
 * **hysteresis**: a new measurement starts a *tentative* track (``id = -1``), *confirmed* (and
   given the next id) after ``confirm_hits`` hits; a confirmed track that misses a frame is
   *lost* (still reported, coasting on its prediction) and is deleted after more than
-  ``max_misses`` consecutive misses; a tentative one after ``tentative_max_misses``.
+  ``max_misses`` consecutive misses; a tentative one after ``tentative_max_misses``;
+* **cut by a side border**: what a side border of the stereo view leaves of an obstacle is a
+  sliver that shrinks as it slides out (or grows as it comes in), so its median ``x`` slides
+  too and its nearest point can jump from one face to another. A cut measurement is placed
+  laterally by its edge away from the border (its 10th or 90th ``x`` percentile, at the offset
+  the obstacle showed when last seen uncut, or first seen); and the step into it gets
+  ``cut_accel_factor`` times the acceleration noise, so the velocity learnt meanwhile is
+  neither trusted nor kept long;
+* **partial measurements**: a measurement with fewer than a quarter of the points a track
+  usually has (a running mean) is a part of the obstacle, and its noise is scaled by how
+  few: a sliver left at a border, another face;
+* **robust update**: a measurement of a confirmed track whose normalised innovation exceeds 9
+  (3 sigma) has its noise scaled up by the excess: the colony may find another face of an
+  obstacle (the side of a box, deeper than its front, once the front has left the view), and
+  that must not be taken for motion;
+* **out of view**: a miss only counts as one when the track could have been seen. The points
+  it was seen at over its last hits, moved with its prediction (and the rig's pose), are
+  projected into both images; when fewer than ``in_view_share`` of them land where the colony
+  can match (inside both images by ``border_margin_px``, inside the search volume), or when
+  it was last seen cut by the side border of the stereo view, the track has left the stereo
+  view (an obstacle the robot drives past, whose measured face slides out at the side while
+  the rest of it may still be in one camera's view) and coasts, still ``lost`` and marked
+  ``in_view = False``, for up to ``max_misses_out_of_view`` frames. An obstacle taken away in
+  the middle of the view is still dropped after ``max_misses``.
 
 :func:`score_tracking` scores tracks against the ground truth of a rendered sequence
 (:mod:`quorumstereo.sequences`): nearest-distance error, id persistence, detection latency,
@@ -25,6 +48,7 @@ velocity error.
 
 from __future__ import annotations
 
+import collections
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Iterable, Sequence
@@ -34,9 +58,16 @@ import numpy as np
 from .result import LocateResult
 
 __all__ = ["TrackerConfig", "Track", "ObstacleTracker", "TRACK_STATES", "TrackingScore", "score_tracking",
-           "match_tracks_to_truth"]
+           "match_tracks_to_truth", "share_in_view"]
 
 TRACK_STATES = ("tentative", "confirmed", "lost")
+_VIEW_POINTS = 64  # points kept per hit for the in-view test
+_EDGE_MIN_POINTS = 10  # an uncut measurement with this many points gives a track its edge offsets
+_NIS_MAX = 9.0  # normalised innovation beyond which a measurement's noise is scaled up
+_PARTIAL_SHARE = 0.25  # a measurement with fewer than this share of a track's usual points is partial
+_N_TYPICAL_RATE = 0.3  # rate of the running mean of a track's point counts...
+_N_TYPICAL_RATE_PARTIAL = 0.05  # ... and after a partial measurement (an obstacle seen in part for
+#                                 long, a second or so, is taken as it is now seen)
 
 
 def _num(x) -> float | None:
@@ -60,19 +91,35 @@ class TrackerConfig:
         Hits that confirm a tentative track.
     max_misses : int
         A confirmed track is deleted after more than this many consecutive missed frames
-        (reported as ``lost`` meanwhile).
+        in which it was predicted in the stereo view (reported as ``lost`` meanwhile).
+    max_misses_out_of_view : int
+        ... and after more than this many consecutive missed frames in all (frames where it
+        was predicted outside the stereo view included).
+    in_view_share : float
+        Share of the points a track was seen at over its last ``view_memory_hits`` hits, moved
+        with its prediction, that must project inside the matchable part of both images for a
+        missed frame to count against ``max_misses``.
+    view_memory_hits : int
+        See ``in_view_share`` (more than one: the last glimpse of an obstacle leaving the view
+        is often a few points on a sliver of it that the colony then no longer finds).
     tentative_max_misses : int
         A tentative track is deleted after more than this many consecutive misses.
     gate_m : float
         Least association gate: distance on the ground plane from a track's predicted front
         point to a measurement, metres.
     gate_sigma : float
-        The gate also reaches this many standard deviations of the prediction.
+        The gate also reaches this many standard deviations of the prediction...
+    gate_max_m : float
+        ... but never further than this, metres (a track that coasted long, out of view, has
+        a wide prediction; it must not take a new obstacle that comes into view elsewhere).
     merge_gap_m : float
         A second measurement whose ground-plane footprint lies within this gap of the one a
         track took is a fragment of the same obstacle and is folded into it.
     accel_sigma_mps2 : float
         Acceleration noise of the constant-velocity model, m/s^2.
+    cut_accel_factor : float
+        ... times this for a step to a measurement cut by a side border of the view (what the
+        border leaves of an obstacle changes as it slides: its velocity is uncertain).
     meas_sigma_m : float
         Measurement noise of the front point at 1 m, metres (grows with the square of depth).
     init_velocity_sigma_mps : float
@@ -81,9 +128,10 @@ class TrackerConfig:
         Obstacles with fewer points are ignored.
     border_margin_px : float
         An obstacle with points within this many pixels of the border of the stereo view (the
-        left image's right edge, the right image's left edge) is *truncated*... (the default
-        is about how near the border the colony finds points: its coarsest level's window,
-        ``2**3 * (5 // 2 + 1)`` pixels, plus the fine window's half)
+        left image's right edge, the right image's left edge) is *truncated* (and *cut*: see
+        the module docstring), and a predicted point this near a border counts as
+        out of view... (the default is about how near the border the colony finds points: its
+        coarsest level's window, ``2**3 * (5 // 2 + 1)`` pixels, plus the fine window's half)
     far_margin_m : float
         ... and so is one whose points reach within this distance of the far end of the search.
     truncated_sigma_m : float
@@ -95,11 +143,16 @@ class TrackerConfig:
 
     confirm_hits: int = 2
     max_misses: int = 6
+    max_misses_out_of_view: int = 30
+    in_view_share: float = 0.5
+    view_memory_hits: int = 5
     tentative_max_misses: int = 1
     gate_m: float = 0.45
     gate_sigma: float = 4.0
+    gate_max_m: float = 1.0
     merge_gap_m: float = 0.25
     accel_sigma_mps2: float = 1.0
+    cut_accel_factor: float = 2.0
     meas_sigma_m: float = 0.01
     init_velocity_sigma_mps: float = 1.0
     min_points: int = 3
@@ -109,16 +162,16 @@ class TrackerConfig:
     default_dt_s: float = 1.0 / 30.0
 
     def __post_init__(self) -> None:
-        for n in ("confirm_hits", "min_points"):
+        for n in ("confirm_hits", "min_points", "view_memory_hits"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{n} must be a positive integer; got {v!r}")
-        for n in ("max_misses", "tentative_max_misses"):
+        for n in ("max_misses", "max_misses_out_of_view", "tentative_max_misses"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
                 raise ValueError(f"{n} must be a non-negative integer; got {v!r}")
-        for n in ("gate_m", "gate_sigma", "accel_sigma_mps2", "meas_sigma_m", "init_velocity_sigma_mps",
-                  "default_dt_s", "truncated_sigma_m"):
+        for n in ("gate_m", "gate_sigma", "gate_max_m", "accel_sigma_mps2", "cut_accel_factor", "meas_sigma_m",
+                  "init_velocity_sigma_mps", "default_dt_s", "truncated_sigma_m"):
             v = getattr(self, n)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"{n} must be a positive number; got {v!r}")
@@ -126,6 +179,9 @@ class TrackerConfig:
             v = getattr(self, n)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"{n} must be a non-negative number; got {v!r}")
+        v = self.in_view_share
+        if isinstance(v, bool) or not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
+            raise ValueError(f"in_view_share must be in [0, 1]; got {v!r}")
 
     def replace(self, **changes) -> "TrackerConfig":
         unknown = set(changes) - {f.name for f in fields(self)}
@@ -175,6 +231,9 @@ class Track:
     truncated : bool
         Its last measurement was cut by the border of the view or the far end of the search
         (its lateral position, and so its velocity, is uncertain).
+    in_view : bool
+        Seen this frame, or (``lost``) predicted inside the stereo view; ``False`` for a
+        lost track coasting outside it (see the module docstring).
     """
 
     id: int
@@ -198,6 +257,7 @@ class Track:
     last_seen_ns: int
     obstacles: tuple = ()
     truncated: bool = False
+    in_view: bool = True
 
     @property
     def speed(self) -> float:
@@ -216,7 +276,8 @@ class Track:
                 "bbox_min": _vec(self.bbox_min), "bbox_max": _vec(self.bbox_max), "n_points": int(self.n_points),
                 "age": int(self.age), "hits": int(self.hits), "misses": int(self.misses),
                 "first_seen_ns": int(self.first_seen_ns), "last_seen_ns": int(self.last_seen_ns),
-                "obstacles": [int(i) for i in self.obstacles], "truncated": bool(self.truncated)}
+                "obstacles": [int(i) for i in self.obstacles], "truncated": bool(self.truncated),
+                "in_view": bool(self.in_view)}
 
 
 # ---------------------------------------------------------------------- measurements
@@ -236,20 +297,45 @@ class _Measurement:
     uv: np.ndarray | None = None    # (n, 2) left pixels
     disp: np.ndarray | None = None  # (n,) disparities
     truncated: bool = False         # cut by the image border or the far end of the volume
+    points_f: np.ndarray | None = None  # (n, 3) the points in the filter's frame
+    cut: int = 0                    # cut by the side border of the stereo view: -1 on the left
+                                    # (the right image's left edge), +1 on the right, 2 both
+    x_q: tuple = (0.0, 0.0)         # 10th and 90th percentiles of the points' rig-frame x
+    anchored: bool = False          # its lateral position is taken from its edge away from the cut
+
+    @property
+    def at_side(self) -> bool:
+        return self.cut != 0
+
+
+def _quantile_sorted(a: np.ndarray, q: float) -> float:
+    """``np.quantile(a, q)`` (linear interpolation) of an already sorted, non-empty array."""
+    h = (a.size - 1) * q
+    i = int(h)
+    j = min(i + 1, a.size - 1)
+    return float(a[i] + (h - i) * (a[j] - a[i]))
 
 
 def _robust_nearest(z: np.ndarray) -> float:
     z = np.sort(z)
     k = min(z.size, max(3, z.size // 10))
-    return float(np.median(z[:k]))
+    return _quantile_sorted(z[:k], 0.5)
 
 
-def _truncated(points, uv, disp, width: int | None, z_far: float | None, margin_px: float,
-               margin_m: float) -> bool:
-    if uv is not None and width is not None and uv.shape[0]:
-        u_right = uv[:, 0] - disp
-        if float(u_right.min()) < margin_px or float(uv[:, 0].max()) > width - 1 - margin_px:
-            return True
+def _cut(uv, disp, width: int | None, margin_px: float) -> int:
+    """Which side border of the stereo view points reach: -1 the right image's left edge
+    (the left of the view), +1 the left image's right edge, 2 both, 0 neither."""
+    if uv is None or width is None or not uv.shape[0]:
+        return 0
+    left = float((uv[:, 0] - disp).min()) < margin_px
+    right = float(uv[:, 0].max()) > width - 1 - margin_px
+    return 2 if (left and right) else (-1 if left else (1 if right else 0))
+
+
+def _truncated(points, cut: int, z_far: float | None, margin_m: float) -> bool:
+    """Cut by a side border, or reaching the far end of the search."""
+    if cut:
+        return True
     if z_far is not None and float(points[:, 2].max()) > z_far - margin_m:
         return True
     return False
@@ -257,22 +343,83 @@ def _truncated(points, uv, disp, width: int | None, z_far: float | None, margin_
 
 def _measure(points: np.ndarray, T: np.ndarray | None, ids: list, uv=None, disp=None, width=None,
              z_far=None, margin_px: float = 0.0, margin_m: float = 0.0) -> _Measurement:
-    front = np.array([np.median(points[:, 0]), np.median(points[:, 1]), _robust_nearest(points[:, 2])])
+    xs = np.sort(points[:, 0])
+    front = np.array([_quantile_sorted(xs, 0.5), _quantile_sorted(np.sort(points[:, 1]), 0.5),
+                      _robust_nearest(points[:, 2])])
     cen = points.mean(axis=0)
     lo, hi = points.min(axis=0), points.max(axis=0)
     if T is None:
         front_f, cen_f = front, cen
         corners = np.array([[lo[0], lo[2]], [hi[0], hi[2]]])
+        points_f = points
     else:
         R, r = T[:3, :3], T[:3, 3]
         front_f, cen_f = R @ front + r, R @ cen + r
         c = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[2], hi[2])]) @ R.T + r
         corners = c[:, [0, 2]]
+        points_f = points @ R.T + r
+    cut = _cut(uv, disp, width, margin_px)
     return _Measurement(points=points, front_rig=front, centroid_rig=cen, bbox_min=lo, bbox_max=hi,
                         nearest=float(front[2]), front_f=front_f, centroid_f=cen_f,
                         foot_lo=corners.min(axis=0), foot_hi=corners.max(axis=0), source_ids=list(ids),
                         uv=uv, disp=disp,
-                        truncated=_truncated(points, uv, disp, width, z_far, margin_px, margin_m))
+                        truncated=_truncated(points, cut, z_far, margin_m), points_f=points_f, cut=cut,
+                        x_q=(_quantile_sorted(xs, 0.1), _quantile_sorted(xs, 0.9)))
+
+
+def _anchored(m: _Measurement, edge: tuple[float, float], T: np.ndarray | None) -> _Measurement:
+    """A measurement cut by a side border, its lateral position taken from its other edge.
+
+    The part of an obstacle that a side border leaves in view is a sliver that shrinks (or
+    grows) as the obstacle slides out (or in); its median ``x`` slides with it, but its edge
+    away from the border is the obstacle's own. ``edge`` holds the offsets of the obstacle's
+    10th and 90th ``x`` percentiles from its median, from the last uncut measurement (or, for
+    an obstacle first seen cut, from its first: a fixed reference on it all the same).
+    """
+    if m.cut == -1:
+        x = m.x_q[1] - edge[1]
+    elif m.cut == 1:
+        x = m.x_q[0] + edge[0]
+    else:
+        return m
+    front = m.front_rig.copy()
+    front[0] = x
+    front_f = front if T is None else T[:3, :3] @ front + T[:3, 3]
+    return replace(m, front_rig=front, front_f=front_f, anchored=True)
+
+
+def share_in_view(points_in_rig: np.ndarray, rig, volume=None, *, margin_px: float = 0.0) -> float:
+    """Share of rig-frame points that the colony could match: in front of the rig, inside
+    both images by ``margin_px`` (rows too) and inside the search ``volume`` (when given).
+
+    Parameters
+    ----------
+    points_in_rig : (N, 3) float64 ndarray
+    rig : StereoRig
+    volume : SearchVolume, optional
+    margin_px : float, keyword-only
+
+    Returns
+    -------
+    float
+        In [0, 1]; 0 for no points.
+    """
+    p = np.asarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
+    if p.shape[0] == 0:
+        return 0.0
+    ok = p[:, 2] > 1e-6
+    if volume is not None:
+        z0, z1 = volume.z_m
+        ok &= (p[:, 2] >= z0) & (p[:, 2] <= z1)
+        if volume.x_m is not None:
+            ok &= (p[:, 0] >= volume.x_m[0]) & (p[:, 0] <= volume.x_m[1])
+        if volume.y_m is not None:
+            ok &= (p[:, 1] >= volume.y_m[0]) & (p[:, 1] <= volume.y_m[1])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        uv, d = rig.project(np.where(ok[:, None], p, [0.0, 0.0, 1.0]))
+    u_r = uv[:, 0] - d
+    ok &= rig.in_view(uv, margin_px) & (u_r >= margin_px) & (u_r <= rig.width - 1 - margin_px)
+    return float(ok.mean())
 
 
 def _footprint_gap(a_lo, a_hi, b_lo, b_hi) -> float:
@@ -315,15 +462,30 @@ class _TrackState:
         self.y = float(m.front_f[1])
         self.hits = 1
         self.misses = 0
+        self.misses_in_view = 0
+        self.in_view = True
         self.age = 1
         self.first_ns = t_ns
         self.last_ns = t_ns
         self.confirmed = False
+        self.seen_at: collections.deque = collections.deque(maxlen=cfg.view_memory_hits)
+        self.n_typical = float(m.points.shape[0])  # running mean of its measurements' point counts
+        # offsets of its 10th and 90th x percentiles from its median x: from its first
+        # measurement, then from the last uncut one (see _anchored)
+        self.edge = (float(m.front_rig[0]) - m.x_q[0], m.x_q[1] - float(m.front_rig[0]))
         self._store(m)
         self.pred = None
 
     def _store(self, m: _Measurement) -> None:
         self.last = m
+        # where it was seen over its last few hits (the filter's frame, at most _VIEW_POINTS
+        # points each), with the filter's position then (called after the update): what "in
+        # view" is judged on. The filter's, not the measured front point: the front of a
+        # sliver cut by the border lies off the obstacle's, and the points do not move with it
+        pts = m.points_f if m.points_f is not None else np.zeros((0, 3))
+        if pts.shape[0] > _VIEW_POINTS:
+            pts = pts[::-(-pts.shape[0] // _VIEW_POINTS)]
+        self.seen_at.append((pts, self.kf.x[:2].copy()))
         self.centroid_offset = m.centroid_f - m.front_f
         self.foot_lo = m.foot_lo - m.front_f[[0, 2]]
         self.foot_hi = m.foot_hi - m.front_f[[0, 2]]
@@ -381,7 +543,9 @@ class ObstacleTracker:
         z = max(float(m.front_rig[2]), 0.2)
         s_z = self.config.meas_sigma_m * z * z + 0.01
         s_x = self.config.meas_sigma_m * z + 0.02
-        if m.truncated:  # the visible part slides along the border: its lateral position says little
+        if m.anchored:  # cut by a side border, placed by its other edge
+            s_x = 2.0 * s_x
+        elif m.truncated:  # the visible part slides along the border: its lateral position says little
             s_x = max(s_x, self.config.truncated_sigma_m)
         Rr = np.diag([s_x ** 2, s_z ** 2])
         if T is None:
@@ -452,13 +616,14 @@ class ObstacleTracker:
             if dt <= 0:
                 dt = cfg.default_dt_s if tr.t_ns != t_ns else 0.0
             tr.pred = tr.kf.predicted(dt, q)
+            tr.dt = dt
 
         # associate, nearest first, confirmed tracks preferred
         pairs = []
         for i, tr in enumerate(self._tracks):
             xp, Pp = tr.pred
             s = math.sqrt(max(Pp[0, 0], Pp[1, 1]))
-            gate = max(cfg.gate_m, cfg.gate_sigma * s)
+            gate = min(max(cfg.gate_m, cfg.gate_sigma * s), max(cfg.gate_m, cfg.gate_max_m))
             for j, m in enumerate(meas):
                 d = float(math.hypot(m.front_f[0] - xp[0], m.front_f[2] - xp[1]))
                 if d <= gate:
@@ -503,25 +668,69 @@ class ObstacleTracker:
             xp, Pp = tr.pred
             if i in t_of:
                 m = meas[t_of[i]]
-                tr.kf.update(xp, Pp, m.front_f[[0, 2]], self._meas_cov(m, T_f))
+                if m.at_side and tr.edge is not None:
+                    m = _anchored(m, tr.edge, T_f)
+                elif not m.at_side:
+                    if tr.last.anchored and tr.last.cut in (-1, 1):
+                        # seen whole again after being placed by its edge: the filter followed
+                        # that edge's reference, which moves to the median now (no motion)
+                        ref = m.x_q[1] - tr.edge[1] if tr.last.cut == -1 else m.x_q[0] + tr.edge[0]
+                        dx = float(m.front_rig[0]) - ref
+                        if T_f is None:
+                            xp = xp + np.array([dx, 0.0, 0.0, 0.0])
+                        else:
+                            xp = xp + np.array([dx * T_f[0, 0], dx * T_f[2, 0], 0.0, 0.0])
+                    if m.points.shape[0] >= _EDGE_MIN_POINTS:
+                        tr.edge = (float(m.front_rig[0]) - m.x_q[0], m.x_q[1] - float(m.front_rig[0]))
+                Rm = self._meas_cov(m, T_f)
+                n = m.points.shape[0]
+                partial = n < _PARTIAL_SHARE * tr.n_typical
+                if partial:
+                    # a few of its usual points: a part of it (what is left of it at a border,
+                    # another face), which says little about where the whole of it is
+                    Rm = Rm * (tr.n_typical / n)
+                tr.n_typical += (_N_TYPICAL_RATE_PARTIAL if partial else _N_TYPICAL_RATE) * (n - tr.n_typical)
+                if m.at_side:
+                    # while a side border cuts it, what is seen of it changes as it slides (its
+                    # nearest point goes from one face to another): the step into this frame
+                    # gets the process noise of a less steady motion, so that the filter
+                    # neither trusts nor keeps long a velocity learnt from such measurements
+                    xp, Pp = tr.kf.predicted(tr.dt, q * cfg.cut_accel_factor ** 2)
+                if tr.confirmed:
+                    # what the colony finds of an obstacle can be another face of it (the side
+                    # of a box, deeper than its front, when the front slides out of the view):
+                    # a measurement far from the prediction is trusted less, the further the less
+                    nu = m.front_f[[0, 2]] - xp[:2]
+                    nis = float(nu @ np.linalg.solve(Pp[:2, :2] + Rm, nu))
+                    if nis > _NIS_MAX:
+                        Rm = Rm * (nis / _NIS_MAX)
+                tr.kf.update(xp, Pp, m.front_f[[0, 2]], Rm)
                 tr.y = 0.7 * tr.y + 0.3 * float(m.front_f[1])
                 tr._store(m)
                 tr.hits += 1
                 tr.misses = 0
                 tr.last_ns = t_ns
                 tr.seen = True
+                tr.misses_in_view = 0
+                tr.in_view = True
             else:
                 tr.kf.x, tr.kf.P = xp, Pp
                 tr.misses += 1
                 tr.seen = False
+                tr.in_view = self._predicted_in_view(tr, xp, T_f, result)
+                tr.misses_in_view += tr.in_view
             tr.t_ns = t_ns
             tr.age += 1
             if not tr.confirmed and tr.hits >= cfg.confirm_hits:
                 tr.confirmed = True
                 tr.id = self._next_id
                 self._next_id += 1
-            limit = cfg.max_misses if tr.confirmed else cfg.tentative_max_misses
-            if tr.misses <= limit:
+            if tr.confirmed:
+                keep = tr.misses_in_view <= cfg.max_misses and tr.misses <= max(cfg.max_misses,
+                                                                                 cfg.max_misses_out_of_view)
+            else:
+                keep = tr.misses <= cfg.tentative_max_misses
+            if keep:
                 survivors.append(tr)
         for j, m in enumerate(meas):
             if j in m_of or j in absorbed:
@@ -539,6 +748,24 @@ class ObstacleTracker:
         reported = [r for r in self._all if r.state != "tentative"]
         reported.sort(key=lambda r: (r.nearest_distance if math.isfinite(r.nearest_distance) else math.inf, r.id))
         return reported
+
+    def _predicted_in_view(self, tr: _TrackState, xp: np.ndarray, T_f, result: LocateResult) -> bool:
+        """Whether the points a track was seen at over its last hits, moved with its
+        prediction, would be in the stereo view now (so that not seeing it is a miss)."""
+        if tr.last.at_side:
+            # last seen cut by the side border, and now not at all: it slid out of the view
+            # (the points seen on a sliver at the border are no guide: the filter follows the
+            # sliver as it slides, and would predict them back into the view)
+            return False
+        parts = [pts + np.array([xp[0] - f[0], 0.0, xp[1] - f[1]]) for pts, f in tr.seen_at if pts.shape[0]]
+        if not parts:
+            return True
+        p = np.vstack(parts)
+        if T_f is not None:
+            R, r = T_f[:3, :3], T_f[:3, 3]
+            p = (p - r) @ R  # world -> the current rig frame
+        share = share_in_view(p, result.rig, result.volume, margin_px=self.config.border_margin_px)
+        return share >= self.config.in_view_share
 
     def _record(self, tr: _TrackState, T_f, T_out) -> Track:
         x = tr.kf.x
@@ -567,7 +794,8 @@ class ObstacleTracker:
                      frame=self._frame or "rig", bbox_min=m.bbox_min.copy(), bbox_max=m.bbox_max.copy(),
                      n_points=int(m.points.shape[0]), age=tr.age, hits=tr.hits, misses=tr.misses,
                      first_seen_ns=tr.first_ns, last_seen_ns=tr.last_ns,
-                     obstacles=tuple(int(i) for i in m.source_ids) if tr.seen else (), truncated=bool(m.truncated))
+                     obstacles=tuple(int(i) for i in m.source_ids) if tr.seen else (), truncated=bool(m.truncated),
+                     in_view=bool(tr.seen or tr.in_view))
 
 
 # ---------------------------------------------------------------------- scoring
@@ -594,9 +822,18 @@ class TrackingScore:
         matched it, counting both (1 = found at once); ``None`` if never found.
     latency_near_max : int or None
         Largest latency of the obstacles first visible within ``near_m`` (``None`` if there is
-        none, or if one of them was never found).
+        none, or if one of them was never found; censored obstacles do not count).
+    latency_censored : list of int
+        Obstacles never found that first became visible in the last ``censor_frames`` frames
+        of the sequence: the sequence ended before their latency could be judged.
     never_found : int
-        Obstacles visible at some frame that no track ever matched.
+        Obstacles visible at some frame that no track ever matched (censored ones included).
+    matched_lost : int
+        Of the matched pairs, those whose track was ``lost`` (coasting on its prediction, not
+        seen that frame): how much of ``id_persistence`` rests on prediction.
+    lost_unmatched : int
+        Lost track-frames that matched no visible obstacle (coasting out of view, or a ghost
+        of an obstacle that went away).
     false_tracks : int
         Track-frames (confirmed tracks seen in a frame) that matched no visible obstacle: a
         second fragment of an obstacle, a ghost, noise.
@@ -620,7 +857,10 @@ class TrackingScore:
     id_switches: int
     latency_frames: dict
     latency_near_max: int | None
+    latency_censored: list
     never_found: int
+    matched_lost: int
+    lost_unmatched: int
     false_tracks: int
     false_track_share: float | None
     velocity_scored_share: float | None
@@ -690,7 +930,7 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
                    min_pixels: int | None = None, image_size: tuple[int, int] | None = None,
                    min_pixel_share: float = 0.003, depth_range=(0.3, 3.0), margin_m: float = 0.2,
                    settle_hits: int = 10, velocity_sigma_max: float | None = 0.15,
-                   velocity_frame: str | None = None) -> TrackingScore:
+                   velocity_frame: str | None = None, censor_frames: int = 3) -> TrackingScore:
     """Score the tracks of a rendered sequence against its ground truth.
 
     Parameters
@@ -715,6 +955,10 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
         lateral position and so an uncertain velocity, which the track says.
     velocity_frame : {"world", "rig"}, optional, keyword-only
         Truth velocity to compare with; default the tracks' own frame.
+    censor_frames : int, keyword-only
+        An obstacle never found that first became visible in the last this many frames is
+        *censored* (:attr:`TrackingScore.latency_censored`): it does not make
+        ``latency_near_max`` ``None``.
 
     Returns
     -------
@@ -726,9 +970,10 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
     vel_err: list[float] = []
     seen: dict[int, list[tuple[int, int | None]]] = {}  # obstacle -> [(frame, matched id or None)]
     first_visible: dict[int, tuple[int, float]] = {}
-    n_frames = visible = matched = vel_total = false_tracks = track_frames = 0
+    n_frames = visible = matched = vel_total = false_tracks = track_frames = matched_lost = lost_unmatched = 0
     per_obs_dist: dict[int, list[float]] = {}
     per_obs_vel: dict[int, list[float]] = {}
+    per_obs_lost: dict[int, int] = {}
     for k, (tracks, truth) in enumerate(frames):
         n_frames += 1
         m = match_tracks_to_truth(tracks, truth, margin_m=margin_m, min_pixels=min_pixels, depth_range=depth_range)
@@ -737,6 +982,8 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
             if t.state == "confirmed":
                 track_frames += 1
                 false_tracks += id(t) not in taken
+            elif t.state == "lost":
+                lost_unmatched += id(t) not in taken
         for o in truth.obstacles:
             if not _visible(o, min_pixels=min_pixels, depth_range=depth_range):
                 continue
@@ -747,6 +994,8 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
             if tr is None:
                 continue
             matched += 1
+            matched_lost += tr.state == "lost"
+            per_obs_lost[o.id] = per_obs_lost.get(o.id, 0) + (tr.state == "lost")
             e = abs(tr.nearest_distance - o.nearest_visible_z_m) / o.nearest_visible_z_m
             dist_err.append(e)
             per_obs_dist.setdefault(o.id, []).append(e)
@@ -761,11 +1010,14 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
     latency: dict[int, int | None] = {}
     per_obstacle: dict[int, dict] = {}
     near_lat: list[int | None] = []
+    censored: list[int] = []
     for oid, rows in seen.items():
         k0 = first_visible[oid][0]
         found = next((k for k, i in rows if i is not None), None)
         latency[oid] = None if found is None else found - k0 + 1
-        if first_visible[oid][1] <= near_m:
+        if found is None and k0 >= n_frames - censor_frames:
+            censored.append(oid)
+        elif first_visible[oid][1] <= near_m:
             near_lat.append(latency[oid])
         ids_after = [i for k, i in rows if found is not None and k >= found]
         got = [i for i in ids_after if i is not None]
@@ -779,6 +1031,7 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
             "visible_frames": len(rows), "first_visible_frame": k0,
             "first_visible_distance_m": first_visible[oid][1], "latency_frames": latency[oid],
             "id": mode, "id_persistence": kept / len(ids_after) if ids_after else None, "id_switches": sw,
+            "matched_frames": len(got), "matched_lost": per_obs_lost.get(oid, 0),
             "distance_error_median": _pct(per_obs_dist.get(oid, []), 50),
             "velocity_error_median": _pct(per_obs_vel.get(oid, []), 50),
             "velocity_error_max": max(per_obs_vel[oid]) if per_obs_vel.get(oid) else None,
@@ -791,8 +1044,9 @@ def score_tracking(frames: Iterable[tuple[Sequence[Track], object]], *, near_m: 
         frames=n_frames, visible=visible, matched=matched, distance_error_median=_pct(dist_err, 50),
         distance_error_p90=_pct(dist_err, 90),
         id_persistence=kept_total / counted_total if counted_total else None, id_switches=switches,
-        latency_frames=latency, latency_near_max=near_max,
-        never_found=sum(1 for v in latency.values() if v is None), false_tracks=false_tracks,
+        latency_frames=latency, latency_near_max=near_max, latency_censored=sorted(censored),
+        never_found=sum(1 for v in latency.values() if v is None), matched_lost=matched_lost,
+        lost_unmatched=lost_unmatched, false_tracks=false_tracks,
         false_track_share=false_tracks / track_frames if track_frames else None,
         velocity_scored_share=len(vel_err) / vel_total if vel_total else None, velocity_error_median=_pct(vel_err, 50),
         velocity_error_p90=_pct(vel_err, 90), velocity_error_max=max(vel_err) if vel_err else None,
