@@ -62,7 +62,9 @@ def test_immigrants_do_not_retrace_the_last_frame(rig, approach):
         res = loc.update(pair.left, pair.right)
         key = np.round(res.uv).astype(int)
         assert len({tuple(k) for k in key}) == len(key)
-    assert res.stats["reported"] == len(res)
+        # the reported points are one per pixel; before that, two bacteria may round to the same
+        # pixel by chance, but immigrants retracing the last frame would make dozens do so
+        assert len(res) <= res.stats["reported"] <= len(res) + 3
 
 
 def test_locate_ignores_the_stream(rig, approach):
@@ -71,3 +73,22 @@ def test_locate_ignores_the_stream(rig, approach):
     loc.update(approach[1].left, approach[1].right)
     b = loc.locate(approach[0].left, approach[0].right)
     np.testing.assert_array_equal(a.points, b.points)
+
+
+def test_entry_immigrants_only_in_a_stream(rig, approach):
+    """Immigrants drawn in the entry strips change a stream (reproducibly), not a single locate."""
+    p = approach[0]
+    a = qs.locate(p.left, p.right, rig, seed=1)
+    b = qs.locate(p.left, p.right, rig, seed=1, entry_immigration=1.0)
+    np.testing.assert_array_equal(a.points, b.points)
+    runs = []
+    for share in (0.0, 1.0, 1.0):
+        loc = qs.Locator(rig, qs.LocatorConfig(seed=1, entry_immigration=share))
+        runs.append([loc.update(q.left, q.right).uv for q in approach[:3]])
+    assert any(x.shape != y.shape or not np.array_equal(x, y) for x, y in zip(runs[0], runs[1]))
+    for x, y in zip(runs[1], runs[2]):
+        np.testing.assert_array_equal(x, y)
+    with pytest.raises(ValueError, match=r"entry_immigration must be in \[0, 1\]"):
+        qs.LocatorConfig(entry_immigration=1.5)
+    with pytest.raises(ValueError, match=r"entry_strip_px must be an integer in \[1, 4096\]"):
+        qs.LocatorConfig(entry_strip_px=0)

@@ -67,6 +67,7 @@ EngineParams = namedtuple("EngineParams", [
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
+    "p_entry", "entry_strip", "receptor_half_u",
 ])
 
 # Indices into the stats vector.
@@ -302,11 +303,14 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
             if p.flat_std > 0.0 and (_window_var(Lp[lev], uk + du, vk + dvv, r) < flat_var
                                      and _window_var(Lp[lev], uk - du, vk - dvv, r) < flat_var):
                 continue
-            d1, ok = _peak_sub(Lp, Rp, lev, uk + du, vk + dvv, dvk, dc, p.receptor_half, r, floor_s, p,
+            # the left and right receptors search further: a face seen obliquely (the side of
+            # a box) changes its disparity fast along the row, more than the floor along a column
+            half = p.receptor_half_u if pair == 0 else p.receptor_half
+            d1, ok = _peak_sub(Lp, Rp, lev, uk + du, vk + dvv, dvk, dc, half, r, floor_s, p,
                                scratch, acc, stats)
             if not ok:
                 return False, conf
-            d2, ok = _peak_sub(Lp, Rp, lev, uk - du, vk - dvv, dvk, dc, p.receptor_half, r, floor_s, p,
+            d2, ok = _peak_sub(Lp, Rp, lev, uk - du, vk - dvv, dvk, dc, half, r, floor_s, p,
                                scratch, acc, stats)
             if not ok or abs(d1 + d2 - 2.0 * dk) > 2.0 * p.receptor_tol:
                 return False, conf
@@ -456,6 +460,71 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
     return got
 
 
+@njit(cache=True, nogil=True)
+def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
+    """A random pixel in a strip where obstacles enter the stereo view; writes ``(u, v, d_lo, d_hi)``.
+
+    Half the time the right image's left strip, ``margin <= u_right < margin + entry_strip``:
+    an obstacle coming in from the left is matchable there first (the left image sees it
+    earlier, where the right image cannot match it, and where it first becomes matchable in
+    the left image depends on its depth). The right pixel senses its own ray on the top level
+    (from the right image to the left, over the volume's disparities) and the bacterium starts
+    at the left pixel that matches it best. Otherwise the left image's right strip, where an
+    obstacle coming in from the right is matchable first. Textured pixels only, not the floor;
+    the barren grid is not consulted (what enters is new).
+    """
+    L0 = Lp[0]
+    R0 = Rp[0]
+    H, W = L0.shape
+    top = p.levels
+    st = 1 << top
+    r = p.r_coarse if top > 0 else p.r_fine
+    dvt = int(round(p.dv / st))
+    lo = int(math.floor(p.d_min / st))
+    hi = min(int(math.ceil(p.d_max / st)), lo + scratch.shape[0] - 1)
+    for attempt in range(p.tumble_tries):
+        v = margin + np.random.random() * (H - 1 - 2 * margin)
+        if np.random.random() < 0.5:
+            ur = margin + np.random.random() * p.entry_strip
+            if _sobel_texture(R0, int(round(ur)), int(round(v)) + p.dv) < p.texture_min:
+                continue
+            ut = int(round(_to_level(ur, st)))
+            vt = int(round(_to_level(v, st)))
+            n = _lvl_scores(Lp, Rp, top, True, ut, vt + dvt, -dvt, -hi, -lo, r, p.mode, scratch, acc)
+            stats[ST_EVALS] += n
+            if n <= 0:
+                continue
+            best, s1, s2 = _best_two_peaks(scratch, n, 1)
+            if s1 <= LOWEST:
+                continue
+            u = ur + (hi - best) * st
+        else:
+            u = W - 1 - margin - np.random.random() * p.entry_strip
+        if not (margin <= u <= W - 1 - margin):
+            continue
+        dlo, dhi = _ray_d_range(u, v, p)
+        if dhi < dlo:
+            continue
+        if _sobel_texture(L0, int(round(u)), int(round(v))) < p.texture_min or _looks_like_floor(L0, R0, u, v, p):
+            continue
+        out4[0] = u
+        out4[1] = v
+        out4[2] = dlo
+        out4[3] = dhi
+        return True
+    return False
+
+
+@njit(cache=True, nogil=True)
+def _immigrant_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats, barren):
+    """Where a fresh bacterium starts: a share ``p_entry`` in the entry strips
+    (:func:`_entry_pixel`), the others anywhere (:func:`_random_textured_pixel`)."""
+    if p.p_entry > 0.0 and np.random.random() < p.p_entry:
+        if _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
+            return True
+    return _random_textured_pixel(Lp[0], Rp[0], margin, p, out4, p.tumble_tries, barren)
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _xyz(u, v, d, p, out3):
     z = p.fxb / max(d + p.doffs, 1e-9)
@@ -590,7 +659,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             bstate[i] = STATE_SEEDED
             stats[ST_SEEDED] += 1
             continue
-        if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries, barren):
+        if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
             _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit, work,
                    scratch, acc, stats, barren)
         else:
@@ -722,7 +791,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                             stats[ST_TO_GROUP] += 1
             if not moved:
                 # tumble: immigrate to a fresh random place
-                if _random_textured_pixel(Lp[0], Rp[0], margin, p, tmp4, p.tumble_tries, barren):
+                if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
                     _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit,
                            work, scratch, acc, stats, barren)
                     stats[ST_TUMBLE] += 1

@@ -88,6 +88,13 @@ class LocatorConfig:
     immigration : float
         In a stream (:meth:`Locator.update`), the share of the population that starts fresh
         each frame; the others start where the last frame's settled bacteria were.
+    entry_immigration : float
+        In a stream, the share of the immigrants (fresh and tumbling bacteria) that start in the
+        strips where obstacles enter the stereo view: the right image's left strip (the right
+        pixel senses its ray to find where to start in the left image) and the left image's
+        right strip.
+    entry_strip_px : int
+        Width of those strips, pixels.
     refine_radius_px : int
         Half-length of the chemotaxis scan along the ray at finer levels, pixels of that level.
     tumble_tries : int
@@ -172,6 +179,8 @@ class LocatorConfig:
     edge_recruitment: bool = True
     quorum_bonus: float = 0.25
     immigration: float = 0.3
+    entry_immigration: float = 0.2
+    entry_strip_px: int = 48
     refine_radius_px: int = 2
     tumble_tries: int = 8
     stop_fraction: float = 0.05
@@ -205,6 +214,7 @@ class LocatorConfig:
         _int_in("iterations", self.iterations, 0, 1000)
         _int_in("quorum_threshold", self.quorum_threshold, 0, 100_000)
         _int_in("refine_radius_px", self.refine_radius_px, 1, 16)
+        _int_in("entry_strip_px", self.entry_strip_px, 1, 4096)
         _int_in("tumble_tries", self.tumble_tries, 1, 1000)
         if self.uniqueness_span_px is not None:
             _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
@@ -221,7 +231,8 @@ class LocatorConfig:
                      "barren_repulsion", "flat_receptor_std",
                      "receptor_tolerance_px", "track_tolerance_px"):
             _non_negative(name, getattr(self, name))
-        for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration"):
+        for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration",
+                     "entry_immigration"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [0, 1]; got {v!r}")

@@ -101,7 +101,8 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         floor_skip=2.0 if config.floor_skip_similarity is None else float(config.floor_skip_similarity),
         floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
         repel=float(config.barren_repulsion), flat_std=float(config.flat_receptor_std),
-        edge_recruit=bool(config.edge_recruitment))
+        edge_recruit=bool(config.edge_recruitment), p_entry=0.0, entry_strip=float(config.entry_strip_px),
+        receptor_half_u=3)
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,
@@ -218,7 +219,21 @@ class Locator:
             # expected to move as much again
             d = d + self._prev_dd[ahead]
             keep = self.rig.in_view(uv) & np.isfinite(d)
-            order = np.argsort(-self._prev_fitness[ahead][keep], kind="stable")
+            fit = self._prev_fitness[ahead][keep]
+            group = self._prev_obstacle[ahead][keep]
+            # the places kept are shared out among the obstacles, fittest first within each
+            # (round robin): a large obstacle cannot crowd out the few points just found on a
+            # new one, which are less fit than its own
+            by_fit = np.argsort(-fit, kind="stable")
+            g = group[by_fit]
+            rank = np.empty(g.size, np.int64)
+            if g.size:
+                o = np.argsort(g, kind="stable")
+                gs = g[o]
+                start = np.r_[0, np.flatnonzero(gs[1:] != gs[:-1]) + 1]
+                size = np.diff(np.r_[start, gs.size])
+                rank[o] = np.arange(gs.size) - np.repeat(start, size)
+            order = by_fit[np.lexsort((np.arange(g.size), rank))]
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
             seeds = np.c_[uv[keep], d[keep]][order][:n_max]
         # fresh random numbers each frame (immigrants must not retrace the last frame's
@@ -227,6 +242,7 @@ class Locator:
         res = self._run(left, right, seeds, frame_seed=(self.config.seed * 1_000_003 + self._frame_index) % 2**32)
         self._prev_points = res.points.copy()
         self._prev_fitness = res.fitness.copy()
+        self._prev_obstacle = np.asarray(res.obstacle).copy()
         self._prev_dd = self._last_climb.copy()
         self._prev_pose = None if T_world_rig is None else np.asarray(T_world_rig, dtype=np.float64).copy()
         if t_ns is not None:
@@ -246,8 +262,8 @@ class Locator:
         t1 = time.perf_counter()
         params, volume, buf = self._prepare(rig)
         cfg = self.config
-        if frame_seed is not None:
-            params = params._replace(seed=int(frame_seed))
+        if frame_seed is not None:  # a frame of a stream: some immigrants watch where obstacles enter
+            params = params._replace(seed=int(frame_seed), p_entry=float(cfg.entry_immigration))
         if cfg.engine == "bacteria":
             pl = build_pyramid(gl, params.levels)
             pr = build_pyramid(gr, params.levels)
