@@ -243,7 +243,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--limit", type=_positive_int, help="only the first N scenes")
     p.add_argument("--stream", action="store_true",
                    help="steady-state ms per frame of a rendered stream against StereoBM instead")
-    p.add_argument("--sequence", default="approach", help="with --stream: approach, crossing, drive_past, appear")
+    p.add_argument("--sequence", default="approach",
+                   help="with --stream: approach, crossing, drive_past, appear, a comma list, or all")
     p.add_argument("--frames", type=_positive_int, default=60, help="with --stream: frames rendered")
     p.add_argument("--size", default="800x600", help="with --stream: WxH")
     p.add_argument("--warmup", type=int, default=10, help="with --stream: frames before steady state")
