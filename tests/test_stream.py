@@ -92,3 +92,29 @@ def test_entry_immigrants_only_in_a_stream(rig, approach):
         qs.LocatorConfig(entry_immigration=1.5)
     with pytest.raises(ValueError, match=r"entry_strip_px must be an integer in \[1, 4096\]"):
         qs.LocatorConfig(entry_strip_px=0)
+
+
+def test_entry_immigrants_sense_next_to_the_border():
+    """A box that has just entered from the left, seen by the right camera only within ~15 px
+    of its left border (closer than the top pyramid level's windows reach): in a stream, entry
+    immigrants there sense on a finer level, and the box's points are found, at its depth."""
+    rig = qs.StereoRig.seed().scaled(800, 600)
+    z, depth = 1.5, 0.4
+    # the box's right edge (the back of its right side face) at 14 px in the right image
+    x_r = 0.5 * rig.focal_baseline / rig.fx + (14.0 - (rig.cx0 + rig.doffs)) * (z + depth) / rig.fx
+    pair = render_pair(box_scene(rig, box_z_m=z, box_x_m=x_r - 0.2, wall_z_m=2.9), rig, seed=3)
+    single = qs.locate(pair.left, pair.right, rig, seed=0)
+    assert not np.any(single.points[:, 2] < z + depth + 0.05)  # a single frame's margins exclude it
+    for seed in (0, 1):
+        loc = qs.Locator(rig, qs.LocatorConfig(seed=seed))
+        for _ in range(3):
+            res = loc.update(pair.left, pair.right)
+        box = res.points[:, 2] < z + depth + 0.05
+        u_right = res.uv[:, 0] - res.disparity
+        assert np.all(u_right[box] < 16.0)
+        assert box.sum() >= 3, f"seed {seed}: {box.sum()} points on the box"
+        ui = np.round(res.uv[box, 0]).astype(int)
+        vi = np.round(res.uv[box, 1]).astype(int)
+        z_true = pair.depth_m[vi, ui]
+        np.testing.assert_array_less(np.abs(res.points[box, 2] - z_true) / z_true, 0.05)
+        assert any(o.nearest_distance < z + depth + 0.05 for o in res.obstacles)

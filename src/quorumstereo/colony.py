@@ -59,6 +59,16 @@ EDGE_COHERENCE = 0.5
 #: Least cost ``1 - similarity`` in the uniqueness test.
 COST_FLOOR = 0.02
 
+#: Pyramid level on which an entry immigrant next to a side border senses its ray: the top
+#: level's window reaches ``r_coarse * 2**levels`` px into the image, too far for an obstacle
+#: that has just entered (on the rendered crossing sequences level 1 found the entering box
+#: sooner than level 2, whose window straddles the box's inner edge while it is that narrow).
+ENTRY_LEVEL = 1
+
+#: Share of the entry immigrants drawn next to the border, closer to it than the colony's
+#: margin (there an obstacle that has just entered is all there is to see of it).
+NEAR_SHARE = 0.5
+
 EngineParams = namedtuple("EngineParams", [
     "agents", "levels", "r_fine", "r_coarse", "mode", "dv",
     "d_min", "d_max", "fxb", "doffs", "fx", "fy", "cx0", "cy0",
@@ -220,6 +230,35 @@ def _peak_sub(Lp, Rp, lev, u, v, dv, dc, half, r, floor_s, p, scratch, acc, stat
     return dc - half + best + _subpixel(scratch[best - 1], s1, scratch[best + 1]), True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _fits(u_left, u_right, lev, r, W):
+    """Whether windows of half-size ``r`` at level ``lev`` around full-resolution columns
+    ``u_left`` (left image) and ``u_right`` (right image) lie inside images ``W`` wide."""
+    s = 1 << lev
+    wk = (W + s - 1) // s
+    a = int(round(_to_level(u_left, s)))
+    b = int(round(_to_level(u_right, s)))
+    return a - r >= 0 and a + r <= wk - 1 and b - r >= 0 and b + r <= wk - 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fit_level(x, p, W):
+    """The top level if a coarse window around full-resolution column ``x`` lies inside an
+    image ``W`` wide there, else :data:`ENTRY_LEVEL`."""
+    lev = p.levels
+    if lev > ENTRY_LEVEL and not _fits(x, x, lev, p.r_coarse, W):
+        return ENTRY_LEVEL
+    return lev
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _edge_margin(p):
+    """Least distance (px) from a side border at which :data:`ENTRY_LEVEL` windows fit."""
+    le = min(p.levels, ENTRY_LEVEL)
+    r = p.r_coarse if le > 0 else p.r_fine
+    return float(max(p.r_fine + 2, (r + 1) << le))
+
+
 @njit(cache=True, nogil=True)
 def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     """Final tests of a point; returns ``(accepted, confidence)``.
@@ -252,7 +291,13 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     dc = int(round(dk))
     urk = int(round(uk - dk))
     tol = (p.lr_tol + 0.5) / sc
+    W = Lp[0].shape[1]
     lu = min(p.levels - 1, 2)
+    if p.p_entry > 0.0:
+        # a stream: next to a side border the coarse windows of the left or right pixel do not
+        # fit in the image (an obstacle that has just entered); those tests go down a level
+        while lu > 1 and not _fits(u0, u0 - d0, lu, p.r_coarse, W):
+            lu -= 1
     if p.unique_half > 0 and lu >= 0:
         # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
         # the coarsest level aliased into one clear peak shows its repeats here
@@ -273,6 +318,9 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         # match must come back (an occluded left pixel, or one whose match lies outside the
         # right image, borrows a right pixel that belongs to another, nearer surface)
         lt = p.levels
+        if p.p_entry > 0.0:
+            while lt > 1 and not _fits(u0, u0 - d0, lt, p.r_coarse, W):
+                lt -= 1
         st_ = 1 << lt
         ut = int(round(_to_level(u0 - d0, st_)))
         vt = int(round(_to_level(v0, st_)))
@@ -295,6 +343,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         # crease between two plain faces of a box, a thin pole): it is skipped, but one pair
         # at least must speak; a single flat receptor (the plain side of a silhouette) fails
         floor_s = p.min_similarity - 0.2
+        wk = Lp[lev].shape[1]
         flat_var = p.flat_std * p.flat_std
         n_pairs = 0
         for pair in range(2):
@@ -306,6 +355,10 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
             # the left and right receptors search further: a face seen obliquely (the side of
             # a box) changes its disparity fast along the row, more than the floor along a column
             half = p.receptor_half_u if pair == 0 else p.receptor_half
+            if pair == 0 and p.p_entry > 0.0 and not (uk - off - dc - half - r >= 0 and uk + off + r <= wk - 1):
+                # a stream, next to a side border: a receptor's window reaches out of an image
+                # (an obstacle that has just entered); the pair says nothing, the other one must
+                continue
             d1, ok = _peak_sub(Lp, Rp, lev, uk + du, vk + dvv, dvk, dc, half, r, floor_s, p,
                                scratch, acc, stats)
             if not ok:
@@ -462,35 +515,44 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
 
 @njit(cache=True, nogil=True)
 def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
-    """A random pixel in a strip where obstacles enter the stereo view; writes ``(u, v, d_lo, d_hi)``.
+    """A random pixel in a strip where obstacles enter the stereo view; writes ``(u, v, d_lo, d_hi, level)``.
 
-    Half the time the right image's left strip, ``margin <= u_right < margin + entry_strip``:
+    Half the time the right image's left strip, ``m_e <= u_right < margin + entry_strip``
+    (a share :data:`NEAR_SHARE` of the draws closer to the border than ``margin``):
     an obstacle coming in from the left is matchable there first (the left image sees it
     earlier, where the right image cannot match it, and where it first becomes matchable in
-    the left image depends on its depth). The right pixel senses its own ray on the top level
-    (from the right image to the left, over the volume's disparities) and the bacterium starts
-    at the left pixel that matches it best. Otherwise the left image's right strip, where an
-    obstacle coming in from the right is matchable first. Textured pixels only, not the floor;
-    the barren grid is not consulted (what enters is new).
+    the left image depends on its depth). The right pixel senses its own ray (from the right
+    image to the left, over the volume's disparities) and the bacterium starts at the left
+    pixel that matches it best. Otherwise the left image's right strip,
+    ``m_e <= W - 1 - u < margin + entry_strip`` (likewise), where an obstacle coming in from the right
+    is matchable first. ``m_e`` (:func:`_edge_margin`) is smaller than the colony's
+    ``margin``: a pixel closer to the border than ``margin`` senses on level
+    :data:`ENTRY_LEVEL`, whose windows fit there, instead of the top level (``level``, the
+    level of its first sensing, says which). Textured pixels only, not the floor; the barren
+    grid is not consulted (what enters is new).
     """
     L0 = Lp[0]
     R0 = Rp[0]
     H, W = L0.shape
     top = p.levels
-    st = 1 << top
-    r = p.r_coarse if top > 0 else p.r_fine
-    dvt = int(round(p.dv / st))
-    lo = int(math.floor(p.d_min / st))
-    hi = min(int(math.ceil(p.d_max / st)), lo + scratch.shape[0] - 1)
+    me = min(_edge_margin(p), margin)
+    span = p.entry_strip + margin - me
     for attempt in range(p.tumble_tries):
         v = margin + np.random.random() * (H - 1 - 2 * margin)
         if np.random.random() < 0.5:
-            ur = margin + np.random.random() * p.entry_strip
+            near = np.random.random() < NEAR_SHARE
+            ur = me + np.random.random() * ((margin - me) if near else span)
             if _sobel_texture(R0, int(round(ur)), int(round(v)) + p.dv) < p.texture_min:
                 continue
+            lev = top if ur >= margin else _fit_level(ur, p, W)
+            st = 1 << lev
+            r = p.r_coarse if lev > 0 else p.r_fine
+            dvt = int(round(p.dv / st))
+            lo = int(math.floor(p.d_min / st))
+            hi = min(int(math.ceil(p.d_max / st)), lo + scratch.shape[0] - 1)
             ut = int(round(_to_level(ur, st)))
             vt = int(round(_to_level(v, st)))
-            n = _lvl_scores(Lp, Rp, top, True, ut, vt + dvt, -dvt, -hi, -lo, r, p.mode, scratch, acc)
+            n = _lvl_scores(Lp, Rp, lev, True, ut, vt + dvt, -dvt, -hi, -lo, r, p.mode, scratch, acc)
             stats[ST_EVALS] += n
             if n <= 0:
                 continue
@@ -498,10 +560,14 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
             if s1 <= LOWEST:
                 continue
             u = ur + (hi - best) * st
+            if not (margin <= u <= W - 1 - margin):
+                continue
         else:
-            u = W - 1 - margin - np.random.random() * p.entry_strip
-        if not (margin <= u <= W - 1 - margin):
-            continue
+            near = np.random.random() < NEAR_SHARE
+            u = W - 1 - me - np.random.random() * ((margin - me) if near else span)
+            lev = top if u <= W - 1 - margin else _fit_level(u, p, W)
+            if not (margin <= u <= W - 1 - me):
+                continue
         dlo, dhi = _ray_d_range(u, v, p)
         if dhi < dlo:
             continue
@@ -511,6 +577,7 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
         out4[1] = v
         out4[2] = dlo
         out4[3] = dhi
+        out4[4] = lev
         return True
     return False
 
@@ -518,10 +585,13 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
 @njit(cache=True, nogil=True)
 def _immigrant_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats, barren):
     """Where a fresh bacterium starts: a share ``p_entry`` in the entry strips
-    (:func:`_entry_pixel`), the others anywhere (:func:`_random_textured_pixel`)."""
+    (:func:`_entry_pixel`), the others anywhere (:func:`_random_textured_pixel`). Writes
+    ``(u, v, d_lo, d_hi, level)`` into ``out4[0:5]``, ``level`` the pyramid level of its first sensing."""
+    out4[4] = p.levels
     if p.p_entry > 0.0 and np.random.random() < p.p_entry:
         if _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
             return True
+    out4[4] = p.levels
     return _random_textured_pixel(Lp[0], Rp[0], margin, p, out4, p.tumble_tries, barren)
 
 
@@ -534,20 +604,22 @@ def _xyz(u, v, d, p, out3):
 
 
 @njit(cache=True, nogil=True)
-def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren):
-    """Place bacterium ``i`` at pixel ``(u, v)`` and let it sense its whole ray at the top level."""
+def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren, lev):
+    """Place bacterium ``i`` at pixel ``(u, v)`` and let it sense its whole ray at level ``lev``
+    (the top level, or a finer one next to a side border: :func:`_entry_pixel`)."""
     bu[i] = u
     bv[i] = v
     work[i, 6] = dlo
     work[i, 7] = dhi
+    work[i, 9] = lev
     # the ray is sensed beyond the volume's far end too: a surface behind it (a far wall)
     # must be seen there, not mistaken for the best match inside the volume
-    d, s1, uniq = _scan_coarse(Lp, Rp, p.levels, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
+    d, s1, uniq = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
     bd[i] = d
     bsim[i] = s1
     g = _sobel_texture(Lp[0], int(round(u)), int(round(v)))
     bfit[i] = max(s1, 0.0) * _weight(g, p.texture_scale) if s1 > LOWEST else LOWEST
-    inside = d >= dlo - 0.5 * (1 << p.levels)
+    inside = d >= dlo - 0.5 * (1 << lev)
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
     if uniq and not inside and s1 >= p.min_similarity:
         # a clear surface beyond the volume (a far wall): nothing to find here
@@ -590,14 +662,15 @@ def _sort_by_depth(order, work, m):
 
 
 @njit(cache=True, nogil=True)
-def _seeded(Lp, Rp, i, u, v, d, margin, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
-    """Place bacterium ``i`` where the last frame left it and climb its ray from there.
+def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
+    """Place bacterium ``i`` where the last frame left it and climb its ray from there
+    (``margin_u``: its least distance from a side border, ``margin`` from the top and bottom).
 
     Climbs from level ``min(1, levels)`` to full resolution around the predicted disparity;
     returns whether it settled there (converged, fit, inside the volume, textured).
     """
     H, W = Lp[0].shape
-    if not (margin <= u <= W - 1 - margin and margin <= v <= H - 1 - margin):
+    if not (margin_u <= u <= W - 1 - margin_u and margin <= v <= H - 1 - margin):
         return False
     dlo, dhi = _ray_d_range(u, v, p)
     if not (dlo - 2.0 <= d <= dhi + 2.0):
@@ -630,9 +703,10 @@ def _seeded(Lp, Rp, i, u, v, d, margin, p, bu, bv, bd, bsim, bfit, work, scratch
 def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
-    ``work`` is an ``(agents, 9)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
+    ``work`` is an ``(agents, 10)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
     4 neighbour count, 5 near-quorum flag, 6-7 the ray's disparity range in the volume, 8 how
-    far (px, signed) a carried-over bacterium climbed from its predicted disparity (0 for others).
+    far (px, signed) a carried-over bacterium climbed from its predicted disparity (0 for others),
+    9 the pyramid level of its last whole-ray sensing.
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
     """
@@ -643,7 +717,10 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     top = p.levels
     s_top = 1 << top
     margin = float(max(p.r_fine + p.consistency_px, p.r_coarse * s_top) + 2)
-    tmp4 = np.empty(4)
+    # in a stream, bacteria carried over may stay closer to a side border (where the entry
+    # immigrants sense on a finer level)
+    seed_margin = min(margin, _edge_margin(p)) if p.p_entry > 0.0 else margin
+    tmp4 = np.empty(5)
     xyz = np.empty(3)
     for i in range(N_STATS):
         stats[i] = 0.0
@@ -654,14 +731,15 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     for i in range(m):
         bstate[i] = STATE_UNSETTLED
         work[i, 8] = 0.0
-        if i < n_seeds and _seeded(Lp, Rp, i, seeds[i, 0], seeds[i, 1], seeds[i, 2], margin, p, bu, bv, bd,
-                                   bsim, bfit, work, scratch, acc, stats):
+        work[i, 9] = top
+        if i < n_seeds and _seeded(Lp, Rp, i, seeds[i, 0], seeds[i, 1], seeds[i, 2], margin, seed_margin, p,
+                                   bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
             bstate[i] = STATE_SEEDED
             stats[ST_SEEDED] += 1
             continue
         if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
             _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit, work,
-                   scratch, acc, stats, barren)
+                   scratch, acc, stats, barren, int(tmp4[4]))
         else:
             bu[i] = 0.5 * W
             bv[i] = 0.5 * H
@@ -780,20 +858,25 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                 if margin <= nu <= W - 1 - margin and margin <= nv <= H - 1 - margin:
                     g = _sobel_texture(Lp[0], int(round(nu)), int(round(nv)))
                     dlo, dhi = _ray_d_range(nu, nv, p)
+                    # next to a side border (a stream only) the top level's windows do not fit:
+                    # the group's depth is tried, and the ray sensed, on a finer level
+                    lr = top
+                    if p.p_entry > 0.0:
+                        lr = min(_fit_level(nu, p, W), _fit_level(nu - bd[kk], p, W))
                     if g >= p.texture_min and dlo <= bd[kk] <= dhi:
-                        d, s1, conv = _climb(Lp, Rp, top, nu, nv, bd[kk], p, scratch, acc, stats)
+                        d, s1, conv = _climb(Lp, Rp, lr, nu, nv, bd[kk], p, scratch, acc, stats)
                         if conv and s1 >= p.settle and dlo <= d <= dhi:
                             # the group's depth fits here: the bacterium moves there and senses
                             # its whole ray (the group's depth must be this ray's unique best)
                             _sense(Lp, Rp, i, nu, nv, dlo, dhi, p, bu, bv, bd, bsim, bfit, work,
-                                   scratch, acc, stats, barren)
+                                   scratch, acc, stats, barren, lr)
                             moved = True
                             stats[ST_TO_GROUP] += 1
             if not moved:
                 # tumble: immigrate to a fresh random place
                 if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
                     _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit,
-                           work, scratch, acc, stats, barren)
+                           work, scratch, acc, stats, barren, int(tmp4[4]))
                     stats[ST_TUMBLE] += 1
         n_now = 0
         for i in range(m):
@@ -816,7 +899,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         conv = True
         s1 = bsim[i]
         if bstate[i] != STATE_SEEDED:  # seeded bacteria already climbed at full resolution
-            for lev in range(top - 1, -1, -1):
+            for lev in range(int(work[i, 9]) - 1, -1, -1):
                 d, s1, c = _climb(Lp, Rp, lev, bu[i], bv[i], d, p, scratch, acc, stats)
                 conv = conv and c
                 if not conv or s1 < p.settle:
@@ -993,7 +1076,7 @@ class EngineBuffers:
         n = max(int(max_disp_span) + 8, 64)
         self.scratch = np.zeros(n)
         self.acc = np.zeros((3, n), np.float32)
-        self.work = np.zeros((agents, 9))
+        self.work = np.zeros((agents, 10))
         self.barren = np.zeros(BARREN_GRID)
 
     def ensure(self, agents: int, max_disp_span: int) -> None:

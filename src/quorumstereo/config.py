@@ -92,7 +92,9 @@ class LocatorConfig:
         In a stream, the share of the immigrants (fresh and tumbling bacteria) that start in the
         strips where obstacles enter the stereo view: the right image's left strip (the right
         pixel senses its ray to find where to start in the left image) and the left image's
-        right strip.
+        right strip. Half of them start closer to the border than the coarsest level's window
+        reaches; those sense on level 1, and their final checks step down to the levels whose
+        windows fit.
     entry_strip_px : int
         Width of those strips, pixels.
     refine_radius_px : int
