@@ -86,12 +86,18 @@ def test_backs_off_when_very_near_and_nothing_behind():
 
 
 def test_height_band():
-    cfg = PolicyConfig()  # robot 0.6 m high, rig 0.5 m up: rig y from -0.44 to +0.1 matters
-    table_top = box(0, -1.0, 1.0, 0.5, 1.0, y0=0.25, y1=0.3)
+    # robot 0.6 m high, rig 0.5 m up, 0.4 m overhead margin: rig y from -0.44 to +0.5 matters
+    cfg = PolicyConfig()
+    shelf = box(0, -1.0, 1.0, 0.5, 1.0, y0=0.55, y1=0.6)  # 1.05 m up: above the band
+    table_top = box(2, -1.0, 1.0, 0.5, 1.0, y0=0.25, y1=0.3)  # 0.75 m up: blocks (legs unseen)
     floor_patch = box(1, -1.0, 1.0, 0.5, 1.0, y0=-0.5, y1=-0.47)
-    assert decide([table_top, floor_patch], config=cfg).reason.kind == "clear"
-    xz, tag = obstacle_points_xz(points=np.array([[0, 0.3, 1.0], [0, -0.48, 1.0], [0, 0.0, 1.0]]), config=cfg)
+    assert decide([shelf, floor_patch], config=cfg).reason.kind == "clear"
+    assert decide([table_top], config=cfg).reason.obstacle_id == 2
+    under = cfg.replace(overhead_margin_m=0.0)  # drive under anything above the robot
+    assert decide([table_top, floor_patch], config=under).reason.kind == "clear"
+    xz, tag = obstacle_points_xz(points=np.array([[0, 0.6, 1.0], [0, -0.48, 1.0], [0, 0.0, 1.0]]), config=cfg)
     assert xz.shape == (1, 2)
+    assert cfg.band_top_m == pytest.approx(1.0)
 
 
 def test_safety_zones():

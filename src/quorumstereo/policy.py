@@ -21,16 +21,22 @@ How it decides
 --------------
 The robot's **corridor** is the strip ``|lateral| <= robot_width_m / 2 + safety_margin_m``
 along a heading. Obstacles (their points when given, else their box footprints) inside the
-height band that matters (between ``floor_tolerance_m`` and ``robot_height_m`` above the floor)
-become 2D points ``(x, z)``. For each candidate heading the free distance is how far along it
-the corridor is empty. The policy takes, among the headings free at least
+height band that matters (between ``floor_tolerance_m`` above the floor and ``robot_height_m +
+overhead_margin_m``: a table top just above the robot blocks it too, as its thin legs may go
+unseen) become 2D points ``(x, z)``. For each candidate heading the free distance is how far
+along it the corridor is empty. The policy takes, among the headings free at least
 ``admit_distance_m`` (or to the goal), the one that best trades the angle to the goal's bearing
-against falling short of ``lookahead_m``, with a little hysteresis; with none, the most open one,
-turning in place. The speed falls smoothly from ``max_linear_mps`` at
+against falling short of ``lookahead_m``, with a little hysteresis; with none, it searches again
+with the narrower ``narrow_margin_m`` (a gap the robot still fits through), and with none still,
+the most open heading, turning in place. The speed falls smoothly from ``max_linear_mps`` at
 ``slow_distance_m`` to zero at ``stop_distance_m``, over the fan of headings between the present
-and the chosen one, and also near obstacles just beside the corridor. A last, separate guard
-makes the forward speed zero whenever anything lies in the straight corridor within
-``stop_distance_m``: the policy never drives forward into an obstacle it knows of.
+and the chosen one, and also near obstacles just beside the corridor. The command is then
+checked along the arc it drives over ``arc_horizon_s``: the speed is cut until no known point
+comes nearer the robot's centre than its radius plus ``arc_margin_m`` (turning in place stays
+allowed). A last, separate guard makes the forward speed zero whenever anything lies in the
+straight corridor within ``stop_distance_m``: the policy never drives forward into an obstacle it
+knows of. :class:`MotionPolicy`, given poses and times, also notices when the robot makes no
+progress to its goal for ``stuck_time_s`` and escapes to a side for a while.
 
 :func:`safety_status` is the stop/go output alone (danger within ``danger_distance_m`` in the
 corridor, and separately in a zone on each side), for robots that only need a brake.
@@ -54,6 +60,9 @@ ACTIONS = ("forward", "turn_left", "turn_right", "stop", "back_off")
 #: Kinds of :class:`Reason`.
 REASONS = ("goal_reached", "clear", "slow", "avoid", "blocked", "stop", "back_off")
 
+#: Escapes steer this far to the side of the goal's bearing (sideways, a little forward: not back
+#: into what the robot saw long ago).
+_ESCAPE_RAD = math.radians(80.0)
 #: Tags of 2D points that are not an obstacle's: a point of the map, a located point outside any obstacle.
 TAG_MAP = -1
 TAG_POINT = -2
@@ -79,8 +88,13 @@ class PolicyConfig:
     robot_width_m : float
         Width of the robot (its footprint fits in a circle of this diameter about the rig).
     robot_height_m : float
-        Height of the robot above the floor: anything entirely higher is ignored (a table top
-        it drives under).
+        Height of the robot above the floor: anything entirely higher than this plus
+        ``overhead_margin_m`` is ignored (a shelf high above it).
+    overhead_margin_m : float
+        What hangs less than this above the robot's top still blocks its way: a table top the
+        robot would fit under stands on legs too thin to be relied on (stereo often misses
+        them), so the robot goes round the table rather than under it. 0: drive under anything
+        higher than the robot.
     mount_height_m : float
         Height of the rig above the floor (the rig frame's ``y = -mount_height_m`` is the floor).
     floor_tolerance_m : float
@@ -135,10 +149,33 @@ class PolicyConfig:
         A new heading must be this much nearer the goal than the previous one to be taken.
     forward_action_deg : float
         Below this heading error (and moving), the discrete action is ``forward``.
+
+    Safety along the path
+    ---------------------
+    narrow_margin_m : float
+        When no heading is clear with ``safety_margin_m``, the headings are searched again with
+        this smaller margin (a narrow gap the robot still fits through); the stop guard then
+        uses the same, narrower corridor.
+    arc_horizon_s : float
+        The command is checked along the arc the robot would drive in this time: no known
+        point may come nearer the robot's centre than ``robot_width_m / 2 + arc_margin_m``
+        (nor nearer than it already is, for one that is nearer already); the speed is cut
+        until the arc is clear (turning in place is always allowed: the footprint is a circle
+        about the rig).
+    arc_margin_m : float
+
+    Getting unstuck (:class:`MotionPolicy` with a pose, a goal point and times)
+    ---------------------------------------------------------------------------
+    stuck_time_s : float
+        No progress of ``stuck_progress_m`` towards the goal in this time: the robot escapes
+        (0: never). It then steers for ``escape_time_s`` (longer each time) to a heading 80
+        degrees to the side of the goal's, the more open side first, then alternating.
+    stuck_progress_m, escape_time_s : float
     """
 
     robot_width_m: float = 0.40
     robot_height_m: float = 0.60
+    overhead_margin_m: float = 0.40
     mount_height_m: float = 0.50
     floor_tolerance_m: float = 0.06
     safety_margin_m: float = 0.10
@@ -161,13 +198,20 @@ class PolicyConfig:
     turn_in_place_deg: float = 25.0
     hysteresis_deg: float = 10.0
     forward_action_deg: float = 15.0
+    narrow_margin_m: float = 0.05
+    arc_horizon_s: float = 1.0
+    arc_margin_m: float = 0.04
+    stuck_time_s: float = 10.0
+    stuck_progress_m: float = 0.3
+    escape_time_s: float = 5.0
 
     def __post_init__(self) -> None:
         for f in fields(self):
             if f.name == "goal_xz_m":
                 continue
             positive = f.name not in ("goal_bearing_rad", "floor_tolerance_m", "safety_margin_m", "shortfall_weight",
-                                      "hysteresis_deg", "back_off_distance_m", "side_zone_m")
+                                      "hysteresis_deg", "back_off_distance_m", "side_zone_m", "narrow_margin_m",
+                                      "arc_horizon_s", "arc_margin_m", "stuck_time_s", "overhead_margin_m")
             lo = None if f.name == "goal_bearing_rad" else 0.0
             object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), lo=lo, positive=positive))
         if self.goal_xz_m is not None:
@@ -185,6 +229,15 @@ class PolicyConfig:
             raise ValueError("floor_tolerance_m must be smaller than robot_height_m")
         if self.heading_step_deg > 45:
             raise ValueError(f"heading_step_deg must be in (0, 45]; got {self.heading_step_deg}")
+        if self.narrow_margin_m > self.safety_margin_m:
+            raise ValueError(f"narrow_margin_m ({self.narrow_margin_m}) must not exceed safety_margin_m "
+                             f"({self.safety_margin_m})")
+
+    @property
+    def band_top_m(self) -> float:
+        """Top of the height band that blocks the robot, above the floor: ``robot_height_m +
+        overhead_margin_m``."""
+        return self.robot_height_m + self.overhead_margin_m
 
     @property
     def corridor_half_width_m(self) -> float:
@@ -346,9 +399,10 @@ def goal_bearing(goal_xz_m, T_world_rig) -> tuple[float, float]:
 
 
 def _in_band_y(y_lo, y_hi, config: PolicyConfig):
-    """Whether a vertical extent (rig ``y``) overlaps the band that matters."""
+    """Whether a vertical extent (rig ``y``) overlaps the band that matters (from the floor
+    tolerance to the robot's height plus the overhead margin)."""
     floor = -config.mount_height_m
-    return (y_hi >= floor + config.floor_tolerance_m) & (y_lo <= floor + config.robot_height_m)
+    return (y_hi >= floor + config.floor_tolerance_m) & (y_lo <= floor + config.band_top_m)
 
 
 def obstacle_points_xz(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=None, map_xz=None,
@@ -491,6 +545,45 @@ def _free_distances(xz: np.ndarray, headings: np.ndarray, c: float, cap: float) 
     return np.minimum(f, cap), idx
 
 
+def _arc_points(v: float, w: float, ts: np.ndarray) -> np.ndarray:
+    """Rig-frame ``(x, z)`` of the robot's centre after ``ts`` seconds at ``(v, w)`` (unicycle)."""
+    if abs(w) < 1e-9:
+        return np.c_[np.zeros_like(ts), v * ts]
+    phi = w * ts
+    rad = v / w
+    return np.c_[-rad * (1.0 - np.cos(phi)), rad * np.sin(phi)]
+
+
+def _arc_safe_speed(xz: np.ndarray, v: float, w: float, cfg: PolicyConfig) -> tuple[float, int]:
+    """The largest of a few fractions of ``v`` whose arc over ``arc_horizon_s`` keeps clear.
+
+    Clear: no point comes nearer the centre than ``keep = robot_width_m / 2 + arc_margin_m``,
+    nor, for a point nearer than that already, nearer than it is. Returns the speed and the
+    index of the point that limited it (-1: none).
+    """
+    if v <= 0 or cfg.arc_horizon_s <= 0 or xz.shape[0] == 0:
+        return v, -1
+    keep = 0.5 * cfg.robot_width_m + cfg.arc_margin_m
+    d0 = np.hypot(xz[:, 0], xz[:, 1])
+    near = np.flatnonzero(d0 < v * cfg.arc_horizon_s + keep)
+    if near.size == 0:
+        return v, -1
+    P = xz[near]
+    allowed = np.minimum(d0[near], keep) - 1e-3
+    ts = np.linspace(cfg.arc_horizon_s / 10, cfg.arc_horizon_s, 10)
+    first_bad = -1
+    for f in (1.0, 0.7, 0.45, 0.25, 0.1):
+        C = _arc_points(v * f, w, ts)
+        d = np.hypot(C[:, None, 0] - P[None, :, 0], C[:, None, 1] - P[None, :, 1])
+        bad = d < allowed[None, :]
+        if not bad.any():
+            return v * f, first_bad
+        if first_bad < 0:
+            k = np.flatnonzero(bad.any(axis=0))
+            first_bad = int(near[k[np.argmin(d0[near][k])]])
+    return 0.0, first_bad
+
+
 def decide(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=None, map_xz=None,
            config: PolicyConfig | None = None, goal_bearing_rad: float | None = None, T_world_rig=None,
            previous_heading_rad: float | None = None, t_ns: int | None = None) -> Command:
@@ -551,8 +644,17 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     headings = np.arange(-n, n + 1) * (math.pi / n)
     headings = headings[headings < math.pi - 1e-9]  # -pi .. pi (exclusive)
     need = cfg.lookahead_m if goal_dist is None else min(cfg.lookahead_m, goal_dist + 0.05)
-    free, lim = _free_distances(xz, headings, c, max(cfg.lookahead_m, cfg.slow_distance_m))
+    cap = max(cfg.lookahead_m, cfg.slow_distance_m)
+    free, lim = _free_distances(xz, headings, c, cap)
     clear = free >= min(need, cfg.admit_distance_m) - 1e-9  # admissible headings
+    narrow = False
+    if not clear.any() and cfg.narrow_margin_m < cfg.safety_margin_m:
+        # no heading clear with the full margin: a narrow gap the robot still fits through
+        c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
+        free_n, lim_n = _free_distances(xz, headings, c_n, cap)
+        clear_n = free_n >= min(need, cfg.admit_distance_m) - 1e-9
+        if clear_n.any():
+            c, free, lim, clear, narrow = c_n, free_n, lim_n, clear_n, True
     full = free >= need - 1e-9
 
     def tag_of(i_heading):
@@ -605,6 +707,13 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     w = float(np.clip(cfg.turn_gain * theta, -cfg.max_angular_rps, cfg.max_angular_rps))
     if kind == "blocked" and abs(w) < 0.3 * cfg.max_angular_rps:
         w = math.copysign(0.3 * cfg.max_angular_rps, theta if theta != 0 else (theta_goal or 1.0))
+    # the arc the command drives must keep clear of every known point
+    v_arc, j_arc = _arc_safe_speed(xz, v, w, cfg)
+    arc_cause = None
+    if v_arc < v - 1e-12:
+        arc_cause = (int(tag[j_arc]) if j_arc >= 0 else TAG_POINT,
+                     float(math.hypot(*xz[j_arc])) if j_arc >= 0 else 0.0, v_arc, v)
+        v = v_arc
 
     # the guard: nothing in the straight corridor within the stop distance lets it move forward
     nearest = safety.nearest_m
@@ -657,6 +766,13 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         reason = Reason("stop", f"stop: {_what(t)} at {d:.2f} m in the corridor; {then}",
                         obstacle_id=t if t >= 0 else None, source=_source(t), distance_m=d, heading_rad=theta,
                         gap_rad=gap, goal_bearing_rad=theta_goal)
+    elif arc_cause is not None:
+        t, d, va, v0 = arc_cause
+        what = "stopping, turning in place" if va <= 0 else f"slowing to {100 * va / max(v0, 1e-9):.0f}%"
+        reason = Reason("slow" if va > 0 else "stop",
+                        f"{what}: the arc to heading {_deg(theta)} passes too near {_what(t)} ({d:.2f} m away)",
+                        obstacle_id=t if t >= 0 else None, source=_source(t), distance_m=d, heading_rad=theta,
+                        gap_rad=gap, goal_bearing_rad=theta_goal)
     elif kind == "blocked":
         t = tag_of(i_best)
         reason = Reason("blocked", f"no clear heading: turning {side_word} to the most open one, {_deg(theta)} "
@@ -667,16 +783,19 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         t = tag_of(i_goal)
         what = ("the goal heading is blocked" if t is None
                 else f"{_what(t)} blocks the goal heading at {free[i_goal]:.2f} m")
-        reason = Reason("avoid", f"turning {side_word} to the gap {_deg(gap[0])} to {_deg(gap[1])}: {what}",
+        reason = Reason("avoid", f"turning {side_word} to the {'narrow ' if narrow else ''}gap {_deg(gap[0])} to "
+                        f"{_deg(gap[1])}: {what}",
                         obstacle_id=t if t is not None and t >= 0 else None, source=None if t is None else _source(t),
                         distance_m=float(free[i_goal]), heading_rad=theta, gap_rad=gap, goal_bearing_rad=theta_goal)
     elif factor < 1.0 and limiter is not None:
         reason = Reason("slow", f"slowing to {100 * factor:.0f}%: {_what(limiter)} near the path "
-                        f"({d_eff:.2f} m free ahead)", obstacle_id=limiter if limiter >= 0 else None,
+                        f"({d_eff:.2f} m free ahead{', a narrow gap' if narrow else ''})",
+                        obstacle_id=limiter if limiter >= 0 else None,
                         source=_source(limiter), distance_m=d_eff, heading_rad=theta, gap_rad=gap,
                         goal_bearing_rad=theta_goal)
     else:
-        reason = Reason("clear", f"path to the goal clear (heading {_deg(theta)})", heading_rad=theta, gap_rad=gap,
+        reason = Reason("clear", f"path to the goal clear (heading {_deg(theta)}{', a narrow gap' if narrow else ''})",
+                        heading_rad=theta, gap_rad=gap,
                         goal_bearing_rad=theta_goal, distance_m=None if nearest is None else nearest)
     return Command(float(v), float(w), action, reason, safety, theta, t_ns)
 
@@ -704,11 +823,46 @@ class MotionPolicy:
         self.reset()
 
     def reset(self) -> None:
-        """Forget the last heading."""
+        """Forget the last heading and the progress made."""
         self._prev_world = None  # (heading as world yaw, or rig heading), with or without a pose
         self._prev_rig = None
         self._prev_cmd = None
         self._prev_t = None
+        self._best = None  # (nearest distance to the goal so far, time it was reached)
+        self._escape = None  # (world heading, until time s, side)
+        self._escapes = 0
+        self._last_side = 0
+
+    def _escape_bearing(self, xz, T: np.ndarray, yaw: float, t_s: float) -> tuple[float, str] | None:
+        """The goal bearing to steer by while escaping (rig frame), or ``None``: not stuck."""
+        cfg = self.config
+        theta_goal, dist = goal_bearing(cfg.goal_xz_m, T)
+        if dist <= cfg.goal_tolerance_m or cfg.stuck_time_s <= 0:
+            self._escape = None
+            return None
+        if self._best is None or dist < self._best[0] - cfg.stuck_progress_m:
+            self._best = (dist, t_s)
+        if self._escape is not None and t_s >= self._escape[1]:
+            self._escape = None
+            self._best = (dist, t_s)  # watch the progress afresh
+        if self._escape is None and t_s - self._best[1] > cfg.stuck_time_s:
+            if self._last_side == 0:  # first escape: the more open side
+                c = cfg.corridor_half_width_m
+                sides = np.array([theta_goal + _ESCAPE_RAD, theta_goal - _ESCAPE_RAD])
+                free, _ = _free_distances(xz, sides, c, cfg.lookahead_m)
+                side = 1 if free[0] >= free[1] else -1
+            else:
+                side = -self._last_side
+            self._last_side = side
+            self._escapes += 1
+            until = t_s + cfg.escape_time_s * (1.0 + 0.5 * (self._escapes - 1))
+            self._escape = (yaw + theta_goal + side * _ESCAPE_RAD, until, side)
+        if self._escape is None:
+            return None
+        head, until, side = self._escape
+        why = (f"escaping to the {'left' if side > 0 else 'right'} (no progress to the goal for "
+               f"{cfg.stuck_time_s:.0f} s, {until - t_s:.1f} s left): ")
+        return float(_wrap(head - yaw)), why
 
     def command(self, obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=None, map_xz=None,
                 goal_bearing_rad: float | None = None, T_world_rig=None, t_ns: int | None = None) -> Command:
@@ -725,9 +879,22 @@ class MotionPolicy:
             prev = self._prev_rig
             if self._prev_cmd is not None and t_ns is not None and self._prev_t is not None:
                 prev -= self._prev_cmd.angular_rps * max(0, int(t_ns) - self._prev_t) * 1e-9
-        cmd = decide(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz, config=self.config,
-                     goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig, previous_heading_rad=prev,
-                     t_ns=t_ns)
+        escape = None
+        cfg = self.config
+        if (yaw is not None and goal_bearing_rad is None and cfg.goal_xz_m is not None and t_ns is not None
+                and cfg.stuck_time_s > 0):
+            xz, _ = obstacle_points_xz(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
+                                       config=cfg)
+            escape = self._escape_bearing(xz, T, yaw, int(t_ns) * 1e-9)
+        if escape is None:
+            cmd = decide(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz, config=cfg,
+                         goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig, previous_heading_rad=prev,
+                         t_ns=t_ns)
+        else:
+            cmd = decide(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
+                         config=cfg.replace(goal_xz_m=None), goal_bearing_rad=escape[0], T_world_rig=T_world_rig,
+                         previous_heading_rad=prev, t_ns=t_ns)
+            cmd = replace(cmd, reason=replace(cmd.reason, text=escape[1] + cmd.reason.text))
         self._prev_rig = cmd.heading_rad
         self._prev_world = None if yaw is None else yaw + cmd.heading_rad
         self._prev_cmd = cmd

@@ -24,12 +24,16 @@ own pose (odometry: integrated commands) drifts from the truth; the renderer use
 map and the goal bearing the belief.
 
 Moving obstacles go back and forth on a straight segment across the room and, like polite
-pedestrians, wait rather than come nearer the robot than ``mover_yield_m`` (0.4 m): every contact
-is the robot's doing (the cameras look forward and cannot see what comes from the side).
+pedestrians, wait rather than come nearer the robot than ``mover_yield_m`` (0.4 m), nor step into
+the strip it is about to drive through (``mover_ahead_s`` of its speed ahead, at least 0.5 m):
+every contact is the robot's doing (the cameras look forward and cannot see what comes from the
+side, nor, in stereo, what steps in just in front of the robot: the two views overlap only
++-0.12 m about the axis at 0.45 m).
 
-Speed: rendering an 800x600 pair takes about 0.3 s, so the loop with rendering cannot run in
-real time; the result reports the frames per second of the whole loop and, separately, of the
-perception and policy alone (images in, command out), the part a robot runs.
+Speed: rendering an 800x600 pair (:func:`quorumstereo.synth.render_images`) takes about 0.1 s on
+one core, so the loop with rendering cannot run in real time; the result reports the frames per
+second of the whole loop and, separately, of the perception and policy alone (images in,
+command out), the part a robot runs. OpenCV runs on one thread meanwhile (one core).
 """
 
 from __future__ import annotations
@@ -589,12 +593,19 @@ _KEY_MUL = 1 << 21  # cell keys: x * _KEY_MUL + z (cells of 5 cm: +-50 km)
 class ObstacleMemory:
     """A short-lived map of obstacle points in the world's floor plane.
 
-    Points are kept on a grid of ``cell_m`` (one per cell). A cell inside the camera's view
-    (``view`` = (half-angle rad, near m, far m)) that no new point has come within ``confirm_m``
-    of (counted in whole cells along each axis) for ``view_timeout_s`` is dropped (what moved
-    away is forgotten quickly); out of view, a cell lives ``duration_s`` after it was last seen
-    (what is beside or behind the robot is remembered).
+    Points are kept on a grid of ``cell_m`` (one per cell). A cell inside the cameras' view
+    (``view`` = (half-angle rad, near m, far m[, half-baseline m]): seen by both cameras, the
+    left one at ``x = -half-baseline``, the right one at ``+half-baseline``, within the half-angle
+    and the range), not hidden behind a point seen now (one nearer by ``occlusion_m`` at the
+    same bearing, within a degree or two), and looked at from within ``facing_deg`` of the
+    direction it was seen from (a face seen from behind is not expected to be seen), that no
+    new point has come within ``confirm_m`` of (counted in whole cells along each axis) for
+    ``view_timeout_s`` is dropped (what moved away is forgotten quickly); elsewhere, a cell lives
+    ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered).
     """
+
+    occlusion_m = 0.15
+    facing_deg = 60.0
 
     def __init__(self, *, cell_m: float = 0.05, duration_s: float = 6.0, view_timeout_s: float = 1.0,
                  confirm_m: float = 0.12):
@@ -604,11 +615,16 @@ class ObstacleMemory:
         self.confirm = float(confirm_m)
         self.xz = np.zeros((0, 2))
         self.t = np.zeros(0)
+        self.seen_from = np.zeros((0, 2))  # unit direction (world x, z) from the robot, when last seen
 
     def add(self, xz_world: np.ndarray, t_s: float, *, T_world_rig=None, view=None) -> None:
         xz = np.asarray(xz_world, float).reshape(-1, 2)
         xz = xz[np.all(np.isfinite(xz), axis=1)]
-        old_x, old_t = self.xz, self.t.copy()
+        old_x, old_t, old_d = self.xz, self.t.copy(), self.seen_from
+        new_d = np.zeros_like(xz)
+        if T_world_rig is not None:
+            rel = xz - np.asarray(T_world_rig, float)[[0, 2], 3]
+            new_d = rel / np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)[:, None]
         if old_x.shape[0] and xz.shape[0]:
             # refresh the old cells the new points confirm: those within ``confirm_m`` (in cells)
             r = max(0, int(math.ceil(self.confirm / self.cell)))
@@ -620,16 +636,44 @@ class ObstacleMemory:
         keep = age < self.duration
         if view is not None and T_world_rig is not None and old_x.shape[0]:
             q = self._to_rig(old_x, T_world_rig)
-            half, near, far = view
+            half, near, far = view[:3]
+            hb = float(view[3]) if len(view) > 3 else 0.0
             rng = np.hypot(q[:, 0], q[:, 1])
-            in_view = (q[:, 1] > 0) & (np.abs(np.arctan2(q[:, 0], q[:, 1])) < half) & (rng > near) & (rng < far)
+            in_view = ((q[:, 1] > 0) & (np.abs(np.arctan2(q[:, 0] + hb, q[:, 1])) < half)
+                       & (np.abs(np.arctan2(q[:, 0] - hb, q[:, 1])) < half) & (rng > near) & (rng < far))
+            if in_view.any() and xz.shape[0]:
+                in_view &= ~self._hidden(q, rng, self._to_rig(xz, T_world_rig))
+            if in_view.any():  # faces seen from behind are not expected to be seen
+                rel = old_x - np.asarray(T_world_rig, float)[[0, 2], 3]
+                now = rel / np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)[:, None]
+                facing = np.sum(now * old_d, axis=1) >= math.cos(math.radians(self.facing_deg))
+                in_view &= facing | ~np.any(old_d != 0, axis=1)
             keep &= ~(in_view & (age > self.view_timeout))
         allx = np.vstack([xz, old_x[keep]])
         allt = np.concatenate([np.full(xz.shape[0], float(t_s)), old_t[keep]])
+        alld = np.vstack([new_d, old_d[keep]])
         if allx.shape[0]:
             _, first = np.unique(self._keys(allx), return_index=True)  # newest first
-            allx, allt = allx[first], allt[first]
-        self.xz, self.t = allx, allt
+            allx, allt, alld = allx[first], allt[first], alld[first]
+        self.xz, self.t, self.seen_from = allx, allt, alld
+
+    def _hidden(self, q: np.ndarray, rng: np.ndarray, seen: np.ndarray, step_deg: float = 1.0) -> np.ndarray:
+        """Which rig-frame cells ``q`` lie behind a point ``seen`` now (nearer by ``occlusion_m``
+        within two bearing bins of ``step_deg``)."""
+        ahead = seen[:, 1] > 0
+        if not ahead.any():
+            return np.zeros(q.shape[0], bool)
+        step = math.radians(step_deg)
+        n = int(math.ceil(2 * math.pi / step)) + 1
+        b = np.floor((np.arctan2(seen[ahead, 0], seen[ahead, 1]) + math.pi) / step).astype(np.int64)
+        nearest = np.full(n, np.inf)
+        np.minimum.at(nearest, np.clip(b, 0, n - 1), np.hypot(seen[ahead, 0], seen[ahead, 1]))
+        wide = nearest.copy()
+        for k in (1, 2):
+            wide[k:] = np.minimum(wide[k:], nearest[:-k])
+            wide[:-k] = np.minimum(wide[:-k], nearest[k:])
+        bq = np.clip(np.floor((np.arctan2(q[:, 0], q[:, 1]) + math.pi) / step).astype(np.int64), 0, n - 1)
+        return wide[bq] < rng - self.occlusion_m
 
     def _keys(self, xz: np.ndarray) -> np.ndarray:
         k = np.floor(xz / self.cell).astype(np.int64)
@@ -722,10 +766,11 @@ def _detect(det, left, right, t_ns: int, T_belief: np.ndarray, stream: bool = Tr
 def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "bacteria",
                   locator_config: LocatorConfig | None = None, policy_config: PolicyConfig | None = None,
                   max_steps: int = 600, dt_s: float = DT_S, goal_radius_m: float = 0.3,
-                  odometry_noise: float = 0.02, memory_s: float = 6.0, footprint: str = "circle",
-                  mover_yield_m: float = 0.4, stream: bool = True, shadow_m: float = 0.3,
+                  odometry_noise: float = 0.02, memory_s: float = 20.0, footprint: str = "circle",
+                  mover_yield_m: float = 0.4, mover_ahead_s: float = 1.5, stream: bool = True,
+                  shadow_m: float = 0.3,
                   video: str | os.PathLike | None = None, video_size_px: int = 640,
-                  on_step: Callable | None = None) -> RoomResult:
+                  on_step: Callable | None = None, single_thread: bool = True) -> RoomResult:
     """Drive one room: render, locate, decide, move, until the goal or ``max_steps``.
 
     Parameters
@@ -754,6 +799,9 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         A moving obstacle waits rather than come nearer the robot than this (a pedestrian's
         personal distance): the cameras look forward only, and could not see one coming from
         the side.
+    mover_ahead_s : float
+        Nor does it step within ``mover_yield_m`` of the robot's footprint moved ahead along its
+        heading by up to ``max(0.5 m, mover_ahead_s * speed)`` (the way it is about to drive).
     shadow_m : float
         The cameras see the front faces only: each mapped point also stands for the
         ``shadow_m`` behind it along its viewing ray (so that a box seen from the front is not
@@ -765,6 +813,9 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         A top-down animation (``.mp4``, ``.avi`` or ``.gif``).
     on_step : callable, optional
         ``on_step(step, command, result)`` after each step.
+    single_thread : bool
+        Run OpenCV on one thread during the room (its setting is restored afterwards), so that
+        the frame rates are those of one core.
 
     Returns
     -------
@@ -783,7 +834,10 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     det = _make_detector(engine, rig, lcfg)
     policy = MotionPolicy(pcfg)
     memory = ObstacleMemory(duration_s=memory_s)
-    view = (math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx) - math.radians(4.0), 0.6, 2.5)
+    # what the memory may forget for not being seen again: seen by both cameras, from 1 m (nearer, the
+    # views overlap too little and a surface may be too near to be matched) to 2.5 m
+    view = (math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx) - math.radians(4.0), 1.0, 2.5,
+            0.5 * rig.baseline_m)
     rng = np.random.default_rng(np.random.SeedSequence([room.seed, 7]))
     bias_v, bias_w = 1.0 + rng.normal(0, odometry_noise / 4), 1.0 + rng.normal(0, odometry_noise / 4)
     walls = wall_shapes(room.scene)
@@ -808,6 +862,9 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     t_start = time.perf_counter()
     step = 0
     el, er = room.effects if room.effects else (None, None)
+    cv_threads = cv2.getNumThreads()
+    if single_thread:
+        cv2.setNumThreads(1)  # the figures are for one core (StereoBM and the renderer use OpenCV)
     try:
         for step in range(max_steps):
             t_ns = int(round(step * dt_s * _NS))
@@ -824,17 +881,17 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
             T_true = robot_pose_matrix(x, z, yaw)
             T_bel = robot_pose_matrix(bx, bz, byaw)
             t0 = time.perf_counter()
-            pair = synth.render_pair(scene, rig, T_world_rig=T_true, effects_left=el, effects_right=er,
-                                     seed=(room.seed + step) % (2**31))
+            left, right = synth.render_images(scene, rig, T_world_rig=T_true, effects_left=el, effects_right=er,
+                                              seed=(room.seed + step) % (2**31))
             t1 = time.perf_counter()
-            res = _detect(det, pair.left, pair.right, t_ns, T_bel, stream)
+            res = _detect(det, left, right, t_ns, T_bel, stream)
             pts = res.points
             keep = np.all(np.isfinite(pts), axis=1)
             if res.on_floor is not None:
                 keep &= ~np.asarray(res.on_floor, bool)
             hgt = pts[:, 1] + rig.mount_height_m
             # obstacle points inside the height band (isolated points are mostly false matches)
-            band = keep & (hgt > pcfg.floor_tolerance_m) & (hgt < height) & (res.obstacle >= 0)
+            band = keep & (hgt > pcfg.floor_tolerance_m) & (hgt < pcfg.band_top_m) & (res.obstacle >= 0)
             pts_b, ids_b = pts[band], res.obstacle[band]
             mapped = _with_shadow(pts_b, shadow_m)
             world = mapped @ T_bel[:3, :3].T + T_bel[:3, 3]
@@ -864,15 +921,16 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
             nx, nz = x - v_t * dt_s * math.sin(ym), z + v_t * dt_s * math.cos(ym)
             bym = byaw + 0.5 * w_c * dt_s
             bx, bz, byaw = bx - v_c * dt_s * math.sin(bym), bz + v_c * dt_s * math.cos(bym), byaw + w_c * dt_s
-            # movers advance unless they would touch the robot (they yield)
+            # movers advance unless they would come near the robot or step into its way (they yield)
+            ahead = max(0.5, mover_ahead_s * max(v_t, 0.0))
+            way = [robot_footprint(nx - f * ahead * math.sin(ny), nz + f * ahead * math.cos(ny), ny, width_m=width,
+                                   shape=footprint) for f in (0.0, 0.25, 0.5, 0.75, 1.0)] + [robot]
             for k, m in enumerate(room.movers):
                 p_new = progress[k] + m.speed_mps * dt_s
                 mx, mz = m.position(p_new)
                 o = replace(scene.obstacles[m.obstacle], x_m=float(mx), z_m=float(mz))
                 sh = obstacle_shapes(o, m.obstacle, floor_y_m=floor_y, height_m=height)
-                near = robot_footprint(nx, nz, ny, width_m=width, shape=footprint)
-                if all(clearance(near, s) > mover_yield_m for s in sh) and \
-                        all(clearance(robot, s) > mover_yield_m for s in sh):
+                if all(clearance(r, s) > mover_yield_m for r in way for s in sh):
                     progress[k] = p_new
             moved_scene = room.scene_at(progress)
             moved = static_shapes + [s for m in room.movers
@@ -898,6 +956,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         if not reached and math.hypot(x - room.goal_xz[0], z - room.goal_xz[1]) <= goal_radius_m:
             reached = True
     finally:
+        cv2.setNumThreads(cv_threads)
         if writer is not None:
             writer.close()
     wall = time.perf_counter() - t_start
@@ -1096,12 +1155,14 @@ def simulate_rooms(*, rooms: int = 50, seed: int = 0, moving: int = 2, n_static=
                    engines: Sequence[str] = ("bacteria",), rig: StereoRig | None = None,
                    locator_config: LocatorConfig | None = None, policy_config: PolicyConfig | None = None,
                    max_steps: int = 600, workers: int = 1, video: str | None = None, video_rooms: int = 1,
-                   progress: Callable[[str], None] | None = None) -> dict[str, list[dict]]:
+                   progress: Callable[[str], None] | None = None,
+                   on_room: Callable[[dict[str, list]], None] | None = None) -> dict[str, list[dict]]:
     """Drive ``rooms`` random rooms with each engine; results per engine, in room order.
 
     Room ``i`` is ``make_room(room_seed(seed, i))``: the same whatever ``workers``. Videos:
     room 0 goes to ``video``, room ``i < video_rooms`` to ``STEM-room{i}.EXT``; with several
-    engines, the engine's name is added to the stem for all but the first.
+    engines, the engine's name is added to the stem for all but the first. ``on_room(results)``
+    is called after each room (rooms not driven yet are ``None``).
     """
     for e in engines:
         if e not in ENGINES:
@@ -1128,6 +1189,8 @@ def simulate_rooms(*, rooms: int = 50, seed: int = 0, moving: int = 2, n_static=
                 progress(f"[{i + 1}/{rooms}] {e}: room {i} {'reached' if r['reached'] else 'NOT reached'}, "
                          f"{r['collisions']} collisions, clearance {r['min_clearance_m']:.2f} m, "
                          f"{r['time_s']:.1f} s, {r['perception_fps']:.0f} fps perception")
+        if on_room is not None:
+            on_room(results)
 
     if workers <= 1:
         for i, j in enumerate(jobs):
@@ -1247,26 +1310,35 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
     engines = [engine] + (["stereobm"] if compare_stereobm and engine != "stereobm" else [])
     prog = None if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
-    results = simulate_rooms(rooms=rooms, seed=seed, moving=moving, n_static=tuple(static), engines=engines,
-                             rig=the_rig, locator_config=lcfg, max_steps=max_steps, workers=workers, video=video,
-                             video_rooms=video_rooms, progress=prog)
-    summaries = {e: summarize(results[e]) for e in engines}
-    doc = {"format": "quorumstereo-simulate", "version": 1, "rooms": rooms, "seed": seed, "moving": moving,
-           "static": list(static), "max_steps": max_steps, "dt_s": DT_S, "rig": the_rig.to_dict(),
-           "locator": lcfg.to_dict(), "policy": PolicyConfig().to_dict(), "summary": summaries, "results": results,
-           "wall_time_s": time.perf_counter() - t0,
-           "note": "loop_fps includes rendering (about 0.3 s per 800x600 pair), so it cannot be real time; "
-                   "perception_fps is the perception and policy alone (images in, command out)."}
     from .result import _clean
 
-    doc = _clean(doc)
-    if json_out:
-        text = json.dumps(doc, indent=1, allow_nan=False) + "\n"
-        if json_out == "-":
-            sys.stdout.write(text)
-            sys.stdout.flush()
-        else:
-            atomic_write_text(json_out, text)
+    def document(results: dict, partial: bool) -> dict:
+        done = [i for i in range(rooms) if all(results[e][i] is not None for e in engines)]
+        res = {e: [results[e][i] for i in done] for e in engines}
+        return _clean({
+            "format": "quorumstereo-simulate", "version": 1, "rooms": rooms, "seed": seed, "moving": moving,
+            "static": list(static), "max_steps": max_steps, "dt_s": DT_S, "rig": the_rig.to_dict(),
+            "locator": lcfg.to_dict(), "policy": PolicyConfig().to_dict(), "partial": partial,
+            "rooms_done": len(done), "summary": {e: summarize(res[e]) for e in engines}, "results": res,
+            "wall_time_s": time.perf_counter() - t0,
+            "note": "loop_fps includes rendering (about 0.1 s per 800x600 pair on one core), so it cannot be "
+                    "real time; perception_fps is the perception and policy alone (images in, command out); "
+                    "OpenCV runs on one thread."})
+
+    def write(doc: dict) -> None:
+        atomic_write_text(json_out, json.dumps(doc, indent=1, allow_nan=False) + "\n")
+
+    on_room = (lambda res: write(document(res, True))) if json_out and json_out != "-" else None
+    results = simulate_rooms(rooms=rooms, seed=seed, moving=moving, n_static=tuple(static), engines=engines,
+                             rig=the_rig, locator_config=lcfg, max_steps=max_steps, workers=workers, video=video,
+                             video_rooms=video_rooms, progress=prog, on_room=on_room)
+    doc = document(results, False)
+    summaries = doc["summary"]
+    if json_out == "-":
+        sys.stdout.write(json.dumps(doc, indent=1, allow_nan=False) + "\n")
+        sys.stdout.flush()
+    elif json_out:
+        write(doc)
     if json_out != "-":
         for e in engines:
             s = summaries[e]

@@ -33,6 +33,7 @@ import json
 import math
 import os
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -40,6 +41,7 @@ from typing import ClassVar, Mapping, NamedTuple, Sequence, Union
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .pfm import read_pfm, write_pfm
 from .rig import StereoRig, atomic_write_bytes, atomic_write_text
@@ -47,7 +49,7 @@ from .rig import StereoRig, atomic_write_bytes, atomic_write_text
 __all__ = [
     "Texture", "Lighting", "CameraEffects", "Floor", "Wall", "Box", "Cylinder", "Pole", "Table",
     "Shelf", "Scene", "ObstacleTruth", "RenderedPair", "SceneExtras",
-    "render_pair", "random_scene", "box_scene", "write_scene", "read_scene_extras",
+    "render_pair", "render_images", "random_scene", "box_scene", "write_scene", "read_scene_extras",
     "preset_effects", "preset_lighting", "scene_seed", "command_render",
     "ObstacleSpec", "TEXTURE_KINDS", "PHOTO_TEXTURES", "OBSTACLE_KINDS", "PRESETS", "DEFAULT_TEXTURE_WEIGHTS",
     "LABEL_NOTHING", "LABEL_FLOOR", "LABEL_WALL", "LABEL_FIRST_OBSTACLE",
@@ -968,15 +970,23 @@ def _texture_levels(tex: Texture) -> tuple[tuple[np.ndarray, ...], str] | None:
     else:
         a = _pattern_albedo(tex)
     a = np.clip(np.broadcast_to(a, (_TEX_N, _TEX_N, 3)), 0.0, 1.0).astype(np.float32)
-    levels = []
+    padded = []
     cur = a
     pad_mode = "wrap" if mode == "wrap" else "symmetric"
     while True:
-        levels.append(np.ascontiguousarray(np.pad(cur, ((1, 1), (1, 1), (0, 0)), mode=pad_mode)))
+        padded.append(np.pad(cur, ((1, 1), (1, 1), (0, 0)), mode=pad_mode))
         n = cur.shape[0]
         if n == 1:
             break
         cur = cv2.resize(cur, (n // 2, n // 2), interpolation=cv2.INTER_AREA)  # exact 2x2 means
+    # the levels are views of one flat buffer (what the compiled renderer reads, see _TexturePack)
+    flat = np.empty(sum(q.size for q in padded), np.float32)
+    levels, o = [], 0
+    for q in padded:
+        v = flat[o:o + q.size].reshape(q.shape)
+        v[...] = q
+        levels.append(v)
+        o += q.size
     return tuple(levels), mode
 
 
@@ -1248,6 +1258,685 @@ def _apply_effects(radiance: np.ndarray, eff: CameraEffects, cx: float, cy: floa
     return np.clip(np.rint(img), 0, 255).astype(np.uint8)
 
 
+# ---------------------------------------------------------------------- compiled renderer
+# The functions above are the reference: numpy over bands of rays. The kernels below do the
+# same arithmetic, operation for operation and in the same order, as loops over pixels, so the
+# images are bit-identical (tests/test_synth.py compares the two paths). What numpy computes
+# with its own SIMD code and libm would not reproduce (log2, arctan2) is still computed by
+# numpy, between the kernels; cv2.remap's bilinear lookup (on float32, a fused multiply-add
+# lerp per axis) is reproduced in :func:`_bilinear3`.
+
+_PLANE, _BOX, _CYL = 0, 1, 2
+#: Which renderer :func:`render_pair` uses: ``"numba"`` (the kernels) or ``"numpy"`` (the reference).
+_RENDERER = "numba"
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _np_mod_pow2(a, b):
+    """numpy's float remainder ``np.mod(a, b)`` for ``b`` a positive power of two.
+
+    Then ``a / b``, its floor and ``floor(a / b) * b`` are exact, and so is the difference
+    whenever ``np.mod`` is (it rounds the same real number otherwise: ``fmod(a, b) + b``).
+    """
+    return a - np.floor(a * (1.0 / b)) * b  # 1 / b and the product are exact too
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _np_fmin(a, b):
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a < b else b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _np_fmax(a, b):
+    if a != a:
+        return b
+    if b != b:
+        return a
+    return a if a > b else b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _np_maximum(a, b):
+    """``np.maximum`` (NaN propagates)."""
+    if a != a or b != b:
+        return a + b
+    return a if a >= b else b
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _ray_dir(a, b, R, ident):
+    if ident:
+        return a, b, 1.0
+    return (R[0, 0] * a + R[0, 1] * b + R[0, 2], R[1, 0] * a + R[1, 1] * b + R[1, 2],
+            R[2, 0] * a + R[2, 1] * b + R[2, 2])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _intersect1(kind, P, dx, dy, dz, idx, idy, idz):
+    """Ray parameter of the hit of one part (``inf``: none); ``P`` its per-camera parameters,
+    ``idx, idy, idz`` the ray's ``1 / dx, 1 / dy, 1 / dz`` (shared by all parts)."""
+    inf = np.inf
+    if kind == _PLANE:
+        t = P[3] / (P[0] * dx + P[1] * dy + P[2] * dz)
+        return t if t > _EPS_T else inf
+    if kind == _BOX:
+        c, s = P[0], P[1]
+        if P[2] != 0.0:
+            ix, iy, iz = 1.0 / (c * dx - s * dz), idy, 1.0 / (s * dx + c * dz)
+        else:
+            ix, iy, iz = idx, idy, idz
+        ax, bx = P[3] * ix, P[4] * ix
+        ay, by = P[5] * iy, P[6] * iy
+        az, bz = P[7] * iz, P[8] * iz
+        tnear = _np_fmax(_np_fmax(_np_fmin(ax, bx), _np_fmin(ay, by)), _np_fmin(az, bz))
+        tfar = _np_fmin(_np_fmin(_np_fmax(ax, bx), _np_fmax(ay, by)), _np_fmax(az, bz))
+        if tnear <= tfar and tnear > _EPS_T:
+            return tnear
+        return inf
+    # cylinder: P = ox, oy, oz, r2, cc, y0, y1, y1 - oy, y0 - oy
+    ox, oy, oz, r2, cc = P[0], P[1], P[2], P[3], P[4]
+    a = dx * dx + dz * dz
+    b = ox * dx + oz * dz
+    disc = b * b - a * cc
+    ts = (-b - math.sqrt(_np_maximum(disc, 0.0))) / a
+    ys = oy + ts * dy
+    t = ts if (disc >= 0 and ts > _EPS_T and ys >= P[5] and ys <= P[6]) else inf
+    for q in range(2):
+        tc = (P[7] if q == 0 else P[8]) * idy
+        xc, zc = ox + tc * dx, oz + tc * dz
+        if tc > _EPS_T and xc * xc + zc * zc <= r2 and tc < t:
+            t = tc
+    return t
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _cast_view_kernel(us, vs, cx, cy, fx, fy, R, ident, kinds, P, box, t_out, pid_out):
+    """Nearest hit of the ray through every ``(us[j], vs[i])``; part ``k`` is only tested in the
+    rows ``box[k, 0] <= i < box[k, 1]`` and columns ``box[k, 2] <= j < box[k, 3]``."""
+    n = kinds.shape[0]
+    active = np.empty(n, np.int64)
+    for i in range(vs.shape[0]):
+        b = -(vs[i] - cy) / fy
+        m = 0  # the parts whose rows cover row i, in order
+        for k in range(n):
+            if box[k, 0] <= i < box[k, 1] and box[k, 2] < box[k, 3]:
+                active[m] = k
+                m += 1
+        for j in range(us.shape[0]):
+            a = (us[j] - cx) / fx
+            dx, dy, dz = _ray_dir(a, b, R, ident)
+            idx, idy, idz = 1.0 / dx, 1.0 / dy, 1.0 / dz
+            best = np.inf
+            bp = -1
+            for q in range(m):
+                k = active[q]
+                if j < box[k, 2] or j >= box[k, 3]:
+                    continue
+                tk = _intersect1(kinds[k], P[k], dx, dy, dz, idx, idy, idz)
+                if tk < best:
+                    best = tk
+                    bp = k
+            t_out[i, j] = best
+            pid_out[i, j] = bp
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _surface_kernel(us, vs, cx, cy, fx, fy, R, ident, C, t, pid, kinds, S, tex_of, tex_plain, texel1, texel2,
+                    L, ambient, diffuse, headlight, head_range, light_pos, f_eff,
+                    su_out, sv_out, shade_out, q1_out, q2_out, side_idx, side_qx, side_qz, side_r):
+    """Surface coordinates, the shading factor and the mip-level arguments of every hit pixel.
+
+    ``q1, q2`` are ``max(footprint, 1e-12) / texel`` of the texture's two lookups (their log2
+    is numpy's); cylinder sides get ``su`` afterwards from ``arctan2`` (numpy's), from the
+    ``(index, qx, qz, r)`` written to ``side_*``. Returns the number of those.
+    """
+    W = us.shape[0]
+    ns = 0
+    for i in range(vs.shape[0]):
+        b = -(vs[i] - cy) / fy
+        for j in range(W):
+            k = pid[i, j]
+            if k < 0:
+                q1_out[i, j] = 1.0
+                q2_out[i, j] = 1.0
+                continue
+            a = (us[j] - cx) / fx
+            ex, ey, ez = _ray_dir(a, b, R, ident)
+            tt = t[i, j]
+            px, py, pz = C[0] + tt * ex, C[1] + tt * ey, C[2] + tt * ez
+            Q = S[k]
+            kind = kinds[k]
+            su = 0.0
+            sv = 0.0
+            if kind == _PLANE:
+                qx, qy, qz = px - Q[0], py - Q[1], pz - Q[2]
+                su = qx * Q[3] + qy * Q[4] + qz * Q[5]
+                sv = qx * Q[6] + qy * Q[7] + qz * Q[8]
+                nx, ny, nz = Q[9], Q[10], Q[11]
+            elif kind == _BOX:
+                c, s = Q[3], Q[4]
+                hx, hy, hz = Q[5], Q[6], Q[7]
+                qx, qy, qz = px - Q[0], py - Q[1], pz - Q[2]
+                lx, ly, lz = c * qx - s * qz, qy, s * qx + c * qz
+                rx, ry, rz = abs(lx) / hx, abs(ly) / hy, abs(lz) / hz
+                if rx >= ry and rx >= rz:
+                    ax = 0
+                elif ry >= rz:
+                    ax = 1
+                else:
+                    ax = 2
+                su = lz + hz if ax == 0 else lx + hx
+                sv = lz + hz if ax == 1 else hy - ly
+                nlx = np.sign(lx) if ax == 0 else 0.0
+                nly = np.sign(ly) if ax == 1 else 0.0
+                nlz = np.sign(lz) if ax == 2 else 0.0
+                nx = c * nlx + s * nlz
+                ny = nly
+                nz = -s * nlx + c * nlz
+            else:  # cylinder: Q = cx, cz, y0, y1, r
+                r = Q[4]
+                qx, qz = px - Q[0], pz - Q[1]
+                rad = math.sqrt(qx * qx + qz * qz)
+                d_side = abs(rad - r)
+                d_top, d_bot = abs(py - Q[3]), abs(py - Q[2])
+                side = d_side <= d_top and d_side <= d_bot
+                top = (not side) and d_top <= d_bot
+                inv = 1.0 / rad if rad > 0 else 0.0
+                if side:
+                    side_idx[ns] = i * W + j
+                    side_qx[ns] = qx
+                    side_qz[ns] = qz
+                    side_r[ns] = r
+                    ns += 1
+                    sv = Q[3] - py
+                    nx, ny, nz = qx * inv, 0.0, qz * inv
+                else:
+                    su = qx + r
+                    sv = qz + r
+                    nx, nz = 0.0, 0.0
+                    ny = 1.0 if top else -1.0
+            ndd = nx * ex + ny * ey + nz * ez
+            flip = -1.0 if ndd > 0 else 1.0
+            nx, ny, nz = nx * flip, ny * flip, nz * flip
+            cos_rel = abs(ndd)
+            footprint = tt / (f_eff * math.sqrt(_np_maximum(cos_rel, 1e-4)))
+            shade = ambient + diffuse * _np_maximum(0.0, nx * L[0] + ny * L[1] + nz * L[2])
+            if headlight > 0:
+                hx_, hy_, hz_ = light_pos[0] - px, light_pos[1] - py, light_pos[2] - pz
+                rr = math.sqrt(hx_ * hx_ + hy_ * hy_ + hz_ * hz_)
+                cos_h = _np_maximum(0.0, (nx * hx_ + ny * hy_ + nz * hz_) / _np_maximum(rr, 1e-9))
+                rq = rr / head_range
+                shade = shade + headlight * cos_h / (1.0 + rq * rq)
+            su_out[i, j] = su
+            sv_out[i, j] = sv
+            shade_out[i, j] = np.float32(shade)
+            ti = tex_of[k]
+            if tex_plain[ti]:
+                q1_out[i, j] = 1.0
+                q2_out[i, j] = 1.0
+            else:
+                f = _np_maximum(footprint, 1e-12)
+                q1_out[i, j] = f / texel1[ti]
+                q2_out[i, j] = f / texel2[ti]
+    return ns
+
+
+#: Lookups of one texture level are one cv2.remap call, on maps of this many columns.
+_REMAP_COLS = 1024
+#: Group of the lookups of level ``k`` of texture ``t``: ``t * _MAX_LEVELS + k``.
+_MAX_LEVELS = 16
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _remap_coord(su, sv, nk, wrap):
+    """:func:`_remap`'s float32 map coordinates of one point in a level of ``nk`` texels."""
+    if wrap:
+        x = _np_mod_pow2(su * nk - 0.5, nk)
+        y = _np_mod_pow2(sv * nk - 0.5, nk)
+    else:
+        x = _np_mod_pow2(su, 2.0)
+        y = _np_mod_pow2(sv, 2.0)
+        x = (2.0 - x if x > 1.0 else x) * nk - 0.5
+        y = (2.0 - y if y > 1.0 else y) * nk - 0.5
+    return np.float32(x + 1.0), np.float32(y + 1.0)
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _lookup_plan_kernel(pid, su_in, sv_in, lam1, lam2, tex_of, tex_plain, tex_aperiodic, tex_wrap, tex_scale, nlev,
+                        sizes, rot_c, rot_s, ap_scale, count, start, frac, k0s, pos, mx, my):
+    """Every texel lookup of a view, grouped by (texture, level) for one cv2.remap call each.
+
+    A pixel makes one lookup (two for an aperiodic texture, ``q = 0, 1``) at level ``k0`` and,
+    unless its blend weight ``frac`` is 0, at ``k0 + 1`` (``which = 0, 1``), exactly as
+    :func:`_sample_levels`. Writes the map coordinates ``mx, my`` (float32, group ``g`` at
+    ``start[g] .. start[g] + count[g]``, groups padded to whole rows of ``_REMAP_COLS``),
+    ``start`` (``n_groups + 1``), ``count``, ``pos`` ``(H W, 2, 2)`` (where each lookup's
+    sample is, -1 none) and ``frac`` ``(H W, 2)`` float32; all preallocated (``count``
+    ``n_groups``, ``start`` ``n_groups + 1``, ``k0s`` ``(H W, 2)`` int8 scratch, ``mx, my`` at
+    least ``4 H W + n_groups * _REMAP_COLS``). Returns the number of map entries used.
+    """
+    H, W = pid.shape
+    n_groups = count.shape[0]
+    count[:] = 0
+    for i in range(H):
+        for j in range(W):
+            k = pid[i, j]
+            if k < 0:
+                continue
+            ti = tex_of[k]
+            if tex_plain[ti]:
+                continue
+            p = i * W + j
+            nq = 2 if tex_aperiodic[ti] else 1
+            for q in range(nq):
+                lam = lam1[i, j] if q == 0 else lam2[i, j]
+                lam = min(max(lam, 0.0), nlev[ti] - 1.0)
+                k0 = int(lam)
+                f = np.float32(lam - k0)
+                k0s[p, q] = k0
+                frac[p, q] = f
+                g = ti * _MAX_LEVELS + k0
+                count[g] += 1
+                if k0 + 1 < nlev[ti] and f != 0:  # frac 0 adds (b - a) * 0: a is exact alone
+                    count[g + 1] += 1
+    start[0] = 0
+    for g in range(n_groups):
+        start[g + 1] = start[g] + (count[g] + _REMAP_COLS - 1) // _REMAP_COLS * _REMAP_COLS
+    total = start[n_groups]
+    for g in range(n_groups):  # padding of the last row of each group
+        for e in range(start[g] + count[g], start[g + 1]):
+            mx[e] = 1.0
+            my[e] = 1.0
+    fill = start[:n_groups].copy()
+    for i in range(H):
+        for j in range(W):
+            k = pid[i, j]
+            if k < 0:
+                continue
+            ti = tex_of[k]
+            if tex_plain[ti]:
+                continue
+            p = i * W + j
+            su = su_in[i, j] / tex_scale[ti]
+            sv = sv_in[i, j] / tex_scale[ti]
+            wrap = tex_wrap[ti]
+            nq = 2 if tex_aperiodic[ti] else 1
+            for q in range(nq):
+                if q == 1:
+                    su, sv = ((rot_c * su - rot_s * sv) * ap_scale + 0.371,
+                              (rot_s * su + rot_c * sv) * ap_scale + 0.613)
+                k0 = np.int64(k0s[p, q])
+                pos[p, q, 1] = -1
+                nw = 2 if (k0 + 1 < nlev[ti] and frac[p, q] != 0) else 1
+                for w in range(nw):
+                    g = ti * _MAX_LEVELS + k0 + w
+                    e = fill[g]
+                    fill[g] += 1
+                    x, y = _remap_coord(su, sv, float(sizes[ti, k0 + w] - 2), wrap)
+                    mx[e] = x
+                    my[e] = y
+                    pos[p, q, w] = e
+    return total
+
+
+@njit(cache=True, nogil=True)
+def _compose_kernel(pid, samples, pos, frac, shade, tex_of, tex_plain, tex_aperiodic, tex_color, tex_mean, ap_norm,
+                    lcol, background, rad):
+    """Radiance of every pixel: the trilinear blend of its samples (and the aperiodic blend of
+    its two lookups, as :func:`_sample_texture`) times the shading."""
+    H, W = pid.shape
+    one = np.float32(1.0)
+    zero = np.float32(0.0)
+    two = np.float32(2.0)
+    for i in range(H):
+        for j in range(W):
+            k = pid[i, j]
+            if k < 0:
+                for c in range(3):
+                    rad[i, j, c] = background[c]
+                continue
+            ti = tex_of[k]
+            p = i * W + j
+            g = shade[i, j]
+            if tex_plain[ti]:
+                for c in range(3):
+                    rad[i, j, c] = tex_color[ti, c] * (g * lcol[c])
+                continue
+            e0, e1 = pos[p, 0, 0], pos[p, 0, 1]
+            f = frac[p, 0]
+            ap = tex_aperiodic[ti]
+            for c in range(3):
+                a = samples[e0, c]
+                if e1 >= 0:
+                    a = a + (samples[e1, c] - a) * f
+                if ap:
+                    b = samples[pos[p, 1, 0], c]
+                    e3 = pos[p, 1, 1]
+                    if e3 >= 0:
+                        b = b + (samples[e3, c] - b) * frac[p, 1]
+                    m = tex_mean[ti, c]
+                    a = min(max((a + b - two * m) * ap_norm + m, zero), one)
+                rad[i, j, c] = a * (g * lcol[c])
+
+
+@njit(cache=True, nogil=True, error_model="numpy")
+def _occlusion_kernel(t_left, a_left, b_left, baseline_m, cx, cy, fx, fy, R, ident, kinds, P, bounds, occ):
+    """:func:`_occlusion`: each left point seen from the right centre; ``bounds[k]`` is
+    ``(active, culled, umin, umax, vmin, vmax)`` of part ``k`` in the right image."""
+    H, W = t_left.shape
+    n = kinds.shape[0]
+    for i in range(H):
+        for j in range(W):
+            z = t_left[i, j]
+            if not math.isfinite(z):
+                occ[i, j] = False
+                continue
+            ur = cx + fx * (a_left[j] - baseline_m / z)
+            vr = cy - fy * b_left[i]
+            if not (ur >= -0.5 and ur <= W - 0.5 and vr >= -0.5 and vr <= H - 0.5):
+                occ[i, j] = True
+                continue
+            a = (ur - cx) / fx
+            b = -(vr - cy) / fy
+            dx, dy, dz = _ray_dir(a, b, R, ident)
+            idx, idy, idz = 1.0 / dx, 1.0 / dy, 1.0 / dz
+            th = np.inf
+            for k in range(n):
+                if bounds[k, 0] == 0.0:
+                    continue
+                if bounds[k, 1] != 0.0 and not (ur >= bounds[k, 2] and ur <= bounds[k, 3]
+                                                and vr >= bounds[k, 4] and vr <= bounds[k, 5]):
+                    continue
+                tk = _intersect1(kinds[k], P[k], dx, dy, dz, idx, idy, idz)
+                if tk < th:
+                    th = tk
+            occ[i, j] = th < z * (1.0 - 1e-7) - 1e-9
+
+
+@njit(cache=True, nogil=True)
+def _effects_pre_kernel(rad, gains, fac, img):
+    """``img = radiance * gains`` then ``*= vignetting factor`` (``fac`` ``(H, W)`` or empty), float32."""
+    H, W = rad.shape[0], rad.shape[1]
+    vig = fac.shape[0] > 0
+    for i in range(H):
+        for j in range(W):
+            for c in range(3):
+                v = rad[i, j, c] * gains[c]
+                if vig:
+                    v = v * fac[i, j]
+                img[i, j, c] = v
+
+
+@njit(cache=True, nogil=True)
+def _effects_post_kernel(img, offset, noise, sigma, out):
+    """``clip(rint(img + offset + noise * sigma), 0, 255)`` as uint8 (``noise`` may be empty)."""
+    H, W = img.shape[0], img.shape[1]
+    add_off = offset != 0.0
+    add_noise = noise.shape[0] > 0
+    for i in range(H):
+        for j in range(W):
+            for c in range(3):
+                v = img[i, j, c]
+                if add_off:
+                    v = v + offset
+                if add_noise:
+                    v = v + noise[i, j, c] * sigma
+                v = np.rint(v)
+                if v < 0:
+                    v = np.float32(0.0)
+                elif v > 255:
+                    v = np.float32(255.0)
+                out[i, j, c] = np.uint8(v)
+
+
+class _TexturePack:
+    """The scene's textures as the kernels read them (flags and parameters per texture)."""
+
+    def __init__(self, textures: Sequence[Texture]):
+        n = len(textures)
+        self.textures = tuple(textures)
+        self.plain = np.zeros(n, np.bool_)
+        self.aperiodic = np.zeros(n, np.bool_)
+        self.wrap = np.ones(n, np.bool_)
+        self.scale = np.ones(n)
+        self.texel1 = np.ones(n)
+        self.texel2 = np.ones(n)
+        self.color = np.zeros((n, 3), np.float32)
+        self.mean = np.zeros((n, 3), np.float32)
+        self.nlev = np.ones(n, np.int64)
+        self.sizes = np.full((n, _MAX_LEVELS), 3, np.int64)
+        self.levels: list = []
+        for i, tex in enumerate(textures):
+            self.color[i] = np.asarray(tex.color_bgr, np.float32)
+            self.scale[i] = tex.scale_m
+            self.texel1[i] = tex.scale_m / _TEX_N
+            self.texel2[i] = tex.scale_m / _TEX_N / _APERIODIC_SCALE
+            pyr = _texture_levels(tex)
+            if pyr is None:
+                self.plain[i] = True
+                self.levels.append(())
+                continue
+            levels, mode = pyr
+            if len(levels) > _MAX_LEVELS:  # pragma: no cover - _TEX_N = 512 makes 10
+                raise ValueError("too many mip levels")
+            self.aperiodic[i] = tex.kind in _APERIODIC_KINDS
+            self.wrap[i] = mode == "wrap"
+            self.mean[i] = levels[-1][1, 1]
+            self.nlev[i] = len(levels)
+            for k, lv in enumerate(levels):
+                self.sizes[i, k] = lv.shape[0]
+            self.levels.append(levels)
+
+
+def _part_tables(parts) -> tuple[np.ndarray, np.ndarray, list[Texture], np.ndarray]:
+    """Kinds, surface parameters, textures and texture index of the parts (camera-free)."""
+    n = len(parts)
+    kinds = np.zeros(n, np.int64)
+    S = np.zeros((n, 12))
+    textures: list[Texture] = []
+    index: dict[Texture, int] = {}
+    tex_of = np.zeros(n, np.int64)
+    for k, p in enumerate(parts):
+        if isinstance(p, _PlanePart):
+            kinds[k] = _PLANE
+            S[k] = np.r_[p.p0, p.e1, p.e2, p.n]
+        elif isinstance(p, _BoxPart):
+            kinds[k] = _BOX
+            S[k, :8] = (p.c[0], p.c[1], p.c[2], p.cos, p.sin, p.h[0], p.h[1], p.h[2])
+        elif isinstance(p, _CylPart):
+            kinds[k] = _CYL
+            S[k, :5] = (p.cx, p.cz, p.y0, p.y1, p.r)
+        else:  # pragma: no cover - all parts are one of the three
+            raise TypeError(f"unknown part {type(p).__name__}")
+        if p.texture not in index:
+            index[p.texture] = len(textures)
+            textures.append(p.texture)
+        tex_of[k] = index[p.texture]
+    return kinds, S, textures, tex_of
+
+
+def _cast_params(parts, O: np.ndarray) -> np.ndarray:
+    """Per-part intersection parameters for rays from ``O`` (the scalars of the ``intersect`` methods)."""
+    P = np.zeros((len(parts), 9))
+    for k, p in enumerate(parts):
+        if isinstance(p, _PlanePart):
+            P[k, :4] = (p.n[0], p.n[1], p.n[2], p.offset - float(O @ p.n))
+        elif isinstance(p, _BoxPart):
+            o = O - p.c
+            c, s = p.cos, p.sin
+            ox, oy, oz = c * o[0] - s * o[2], o[1], s * o[0] + c * o[2]
+            hx, hy, hz = p.h
+            P[k] = (c, s, 1.0 if p.rotated else 0.0, -hx - ox, hx - ox, -hy - oy, hy - oy, -hz - oz, hz - oz)
+        else:
+            ox, oy, oz = O[0] - p.cx, O[1], O[2] - p.cz
+            r2 = p.r * p.r
+            P[k] = (ox, oy, oz, r2, ox * ox + oz * oz - r2, p.y0, p.y1, p.y1 - oy, p.y0 - oy)
+    return P
+
+
+class _Compiled:
+    """A scene's parts and textures, ready for the kernels."""
+
+    def __init__(self, parts):
+        self.parts = parts
+        self.kinds, self.S, textures, self.tex_of = _part_tables(parts)
+        self.tex = _TexturePack(textures)
+
+
+def _grid_boxes(parts, cam: _Camera, us, vs) -> np.ndarray:
+    """Per part, the rows and columns of the grid its projected bounds cover (as :func:`_cast_grid`)."""
+    box = np.zeros((len(parts), 4), np.int64)
+    for k, p in enumerate(parts):
+        bd = cam.screen_bounds(p)
+        if bd is False:
+            continue
+        if bd is None:
+            box[k] = (0, len(vs), 0, len(us))
+            continue
+        box[k] = (np.searchsorted(vs, bd[2], "left"), np.searchsorted(vs, bd[3], "right"),
+                  np.searchsorted(us, bd[0], "left"), np.searchsorted(us, bd[1], "right"))
+    return box
+
+
+_SCRATCH = threading.local()
+
+
+def _scratch(name: str, shape, dtype) -> np.ndarray:
+    """A per-thread work array, reused from call to call (fresh large arrays cost page faults)."""
+    store = getattr(_SCRATCH, "arrays", None)
+    if store is None:
+        store = _SCRATCH.arrays = {}
+    shape = tuple(int(x) for x in np.atleast_1d(shape))
+    a = store.get(name)
+    if a is None or a.shape != shape or a.dtype != np.dtype(dtype):
+        a = store[name] = np.empty(shape, dtype)
+    return a
+
+
+def _render_view_nb(comp: _Compiled, cam: _Camera, width, height, s, *, shade, lighting=None, light_pos=None,
+                    background=(0, 0, 0), slot: int = 0, keep: bool = True):
+    """:func:`_render_view` with the kernels (bit-identical).
+
+    ``slot`` names the work arrays the radiance lives in (views rendered one after the other
+    and used together need different slots); ``keep=False`` returns ``t`` and ``pid`` in work
+    arrays too (valid until the next call with the same slot).
+    """
+    parts = comp.parts
+    us = (np.arange(width * s) + 0.5) / s - 0.5
+    vs = (np.arange(height * s) + 0.5) / s - 0.5
+    W, H = width * s, height * s
+    R = np.ascontiguousarray(cam.R, dtype=np.float64)
+    P = _cast_params(parts, cam.C)
+    box = _grid_boxes(parts, cam, us, vs)
+    if keep:
+        t, pid = np.empty((H, W)), np.empty((H, W), np.int32)
+    else:
+        t, pid = _scratch(f"t{slot}", (H, W), np.float64), _scratch(f"pid{slot}", (H, W), np.int32)
+    _cast_view_kernel(us, vs, float(cam.cx), float(cam.cy), float(cam.fx), float(cam.fy), R, cam.identity,
+                      comp.kinds, P, box, t, pid)
+    if not shade:
+        return t, pid, None
+    tx = comp.tex
+    n = H * W
+    su, sv = _scratch("su", (H, W), np.float64), _scratch("sv", (H, W), np.float64)
+    shade32 = _scratch("shade", (H, W), np.float32)
+    q1, q2 = _scratch("q1", (H, W), np.float64), _scratch("q2", (H, W), np.float64)
+    side_idx = _scratch("side_idx", n, np.int64)
+    side_qx, side_qz, side_r = (_scratch(f"side_{x}", n, np.float64) for x in ("qx", "qz", "r"))
+    L = np.asarray(lighting.direction, dtype=np.float64)
+    lp = np.asarray(light_pos, dtype=np.float64)
+    ns = _surface_kernel(us, vs, float(cam.cx), float(cam.cy), float(cam.fx), float(cam.fy), R, cam.identity,
+                         np.asarray(cam.C, np.float64), t, pid, comp.kinds, comp.S, comp.tex_of, tx.plain,
+                         tx.texel1, tx.texel2, L, float(lighting.ambient), float(lighting.diffuse),
+                         float(lighting.headlight), float(lighting.headlight_range_m), lp, float(cam.fx * s),
+                         su, sv, shade32, q1, q2, side_idx, side_qx, side_qz, side_r)
+    if ns:
+        su.ravel()[side_idx[:ns]] = np.arctan2(side_qz[:ns], side_qx[:ns]) * side_r[:ns]
+    lam1 = np.log2(q1, out=q1)
+    lam2 = np.log2(q2, out=q2) if tx.aperiodic.any() else q2
+    c, s_ = _APERIODIC_ROT
+    n_groups = len(tx.textures) * _MAX_LEVELS
+    cap = 4 * n + n_groups * _REMAP_COLS
+    count, start = np.empty(n_groups, np.int64), np.empty(n_groups + 1, np.int64)
+    frac, k0s = _scratch("frac", (n, 2), np.float32), _scratch("k0s", (n, 2), np.int8)
+    pos = _scratch("pos", (n, 2, 2), np.int32)
+    mx, my = _scratch("mx", cap, np.float32), _scratch("my", cap, np.float32)
+    _lookup_plan_kernel(pid, su, sv, lam1, lam2, comp.tex_of, tx.plain, tx.aperiodic, tx.wrap, tx.scale, tx.nlev,
+                        tx.sizes, c, s_, _APERIODIC_SCALE, count, start, frac, k0s, pos, mx, my)
+    samples = _scratch("samples", (cap, 3), np.float32)
+    for g in np.flatnonzero(count):
+        ti, k = divmod(int(g), _MAX_LEVELS)
+        a, b = int(start[g]), int(start[g + 1])
+        shp = (-1, _REMAP_COLS)
+        out = samples[a:b].reshape(-1, _REMAP_COLS, 3)
+        res = cv2.remap(tx.levels[ti][k], mx[a:b].reshape(shp), my[a:b].reshape(shp), cv2.INTER_LINEAR, dst=out,
+                        borderMode=cv2.BORDER_REPLICATE)
+        if not np.shares_memory(res, out):  # pragma: no cover - cv2 wrote elsewhere
+            out[...] = res
+    rad = _scratch(f"rad{slot}", (H, W, 3), np.float32)
+    _compose_kernel(pid, samples, pos, frac, shade32, comp.tex_of, tx.plain, tx.aperiodic, tx.color, tx.mean,
+                    np.float32(1.0 / math.sqrt(2.0)), np.asarray(lighting.color_bgr, np.float32),
+                    np.asarray(background, np.float32), rad)
+    return t, pid, rad
+
+
+def _occlusion_nb(comp: _Compiled, cam_right: _Camera, t_left, a_left, b_left, baseline_m, width,
+                  height) -> np.ndarray:
+    """:func:`_occlusion` with the kernel (identical)."""
+    parts = comp.parts
+    bounds = np.zeros((len(parts), 6))
+    for k, p in enumerate(parts):
+        bd = cam_right.screen_bounds(p)
+        if bd is False:
+            continue
+        if bd is None:
+            bounds[k, 0] = 1.0
+        else:
+            bounds[k] = (1.0, 1.0, bd[0], bd[1], bd[2], bd[3])
+    occ = np.empty(t_left.shape, np.bool_)
+    _occlusion_kernel(np.ascontiguousarray(t_left, dtype=np.float64), np.asarray(a_left, np.float64),
+                      np.asarray(b_left, np.float64), float(baseline_m), float(cam_right.cx), float(cam_right.cy),
+                      float(cam_right.fx), float(cam_right.fy), np.ascontiguousarray(cam_right.R, dtype=np.float64),
+                      cam_right.identity, comp.kinds, _cast_params(parts, cam_right.C), bounds, occ)
+    return occ
+
+
+@functools.lru_cache(maxsize=8)
+def _vignette_factor(h: int, w: int, cx: float, cy: float, vignetting: float) -> np.ndarray:
+    """The ``(H, W)`` float32 factor of :func:`_apply_effects` (read-only, cached)."""
+    du = (np.arange(w, dtype=np.float32) - cx) ** 2
+    dv = (np.arange(h, dtype=np.float32) - cy) ** 2
+    rmax2 = max(cx ** 2, (w - 1 - cx) ** 2) + max(cy ** 2, (h - 1 - cy) ** 2)
+    fac = np.ascontiguousarray(1.0 - vignetting * (dv[:, None] + du[None, :]) / np.float32(rmax2))
+    fac.setflags(write=False)
+    return fac
+
+
+def _apply_effects_nb(radiance: np.ndarray, eff: CameraEffects, cx: float, cy: float,
+                      rng: np.random.Generator) -> np.ndarray:
+    """:func:`_apply_effects` with the kernels (identical; the same draws of ``rng``)."""
+    h, w = radiance.shape[:2]
+    gains = np.asarray([255.0 * eff.gain * x for x in eff.white_balance_bgr], np.float32)
+    fac = (_vignette_factor(h, w, float(cx), float(cy), float(eff.vignetting)) if eff.vignetting > 0
+           else np.zeros((0, 0), np.float32))
+    img = _scratch("fx_img", (h, w, 3), np.float32)
+    _effects_pre_kernel(np.ascontiguousarray(radiance, dtype=np.float32), gains, fac, img)
+    if eff.blur_sigma_px > 0:
+        blurred = _scratch("fx_blur", (h, w, 3), np.float32)
+        res = cv2.GaussianBlur(img, (0, 0), eff.blur_sigma_px, dst=blurred, borderType=cv2.BORDER_REFLECT)
+        img = blurred if np.shares_memory(res, blurred) else res
+    noise = np.zeros((0, 0, 0), np.float32)
+    if eff.noise_sigma > 0:  # the draws of rng.standard_normal(img.shape, dtype=np.float32)
+        noise = rng.standard_normal(dtype=np.float32, out=_scratch("fx_noise", (h, w, 3), np.float32))
+    out = np.empty((h, w, 3), np.uint8)
+    _effects_post_kernel(img, np.float32(eff.offset), noise, np.float32(eff.noise_sigma), out)
+    return out
+
+
 # ---------------------------------------------------------------------- presets
 _PRESET_EFFECTS = {
     "day": (CameraEffects(gain=1.0, offset=0.0, white_balance_bgr=(1.0, 1.0, 1.0), noise_sigma=1.0,
@@ -1314,6 +2003,96 @@ def _check_pose(T_world_rig) -> np.ndarray:
     return T
 
 
+class _Views(NamedTuple):
+    left: np.ndarray
+    right: np.ndarray
+    t_left: np.ndarray
+    pid_left: np.ndarray
+    parts: list
+    occlusion: object
+    cam_right: "_Camera"
+    T: np.ndarray
+    effects_left: CameraEffects
+    effects_right: CameraEffects
+    lighting: Lighting
+    supersample: int
+    seed: int
+
+
+def _render_views(scene, rig, T_world_rig, effects_left, effects_right, preset, seed, supersample) -> _Views:
+    """Check the arguments and render both images (and the left view's hits at pixel centres)."""
+    if not isinstance(scene, Scene):
+        raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
+    if not isinstance(rig, StereoRig):
+        raise ValueError(f"rig must be a StereoRig, got {type(rig).__name__}")
+    if preset is not None:
+        _choice("preset", preset, PRESETS)
+    seed = _int("seed", seed, lo=0)
+    s = _int("supersample", supersample, lo=1, hi=4)
+    for n, e in (("effects_left", effects_left), ("effects_right", effects_right)):
+        if e is not None and not isinstance(e, CameraEffects):
+            raise ValueError(f"{n} must be a CameraEffects, got {type(e).__name__}")
+    T = _check_pose(T_world_rig)
+    floor_y = scene.resolved_floor_y(rig)
+    if preset is not None:
+        pl, pr = preset_effects(preset)
+        effects_left = effects_left or pl
+        effects_right = effects_right or pr
+    effects_left = effects_left or CameraEffects()
+    effects_right = effects_right or CameraEffects()
+    lighting = preset_lighting(preset, scene.lighting)
+
+    parts = _compile(scene, floor_y)
+    if _RENDERER == "numba":
+        comp = _Compiled(parts)
+        view = functools.partial(_render_view_nb, comp)
+        occlusion = functools.partial(_occlusion_nb, comp)
+        effects = _apply_effects_nb
+    else:
+        view = functools.partial(_render_view, parts)
+        occlusion = functools.partial(_occlusion, parts)
+        effects = _apply_effects
+    R, tw = T[:3, :3], T[:3, 3]
+    half_b = 0.5 * rig.baseline_m
+    cam_l = _Camera(tw + R @ np.array([-half_b, 0.0, 0.0]), R, rig.fx, rig.fy, rig.cx0, rig.cy0)
+    cam_r = _Camera(tw + R @ np.array([half_b, 0.0, 0.0]), R, rig.fx, rig.fy, rig.cx1, rig.cy1)
+    W, H = rig.width, rig.height
+    kw = dict(shade=True, lighting=lighting, light_pos=tw, background=scene.background_bgr)
+
+    nb = {"slot": 0, "keep": s == 1} if _RENDERER == "numba" else {}
+    t_l, pid_l, rad_l = view(cam_l, W, H, s, **kw, **nb)
+    nb = {"slot": 1, "keep": False} if _RENDERER == "numba" else {}
+    _, _, rad_r = view(cam_r, W, H, s, **kw, **nb)
+    if s > 1:
+        rad_l = rad_l.reshape(H, s, W, s, 3).mean(axis=(1, 3))
+        rad_r = rad_r.reshape(H, s, W, s, 3).mean(axis=(1, 3))
+        t_l, pid_l, _ = view(cam_l, W, H, 1, shade=False)
+
+    ss = np.random.SeedSequence(seed)
+    rng_l, rng_r = (np.random.default_rng(x) for x in ss.spawn(2))
+    left = effects(rad_l, effects_left, rig.cx0, rig.cy0, rng_l)
+    right = effects(rad_r, effects_right, rig.cx1, rig.cy1, rng_r)
+    return _Views(left, right, t_l, pid_l, parts, occlusion, cam_r, T, effects_left, effects_right, lighting, s,
+                  seed)
+
+
+def render_images(scene: Scene, rig: StereoRig, *, T_world_rig=None, effects_left: CameraEffects | None = None,
+                  effects_right: CameraEffects | None = None, preset: str | None = None, seed: int = 0,
+                  supersample: int = 1) -> tuple[np.ndarray, np.ndarray]:
+    """The images of :func:`render_pair` alone (the same pixels), without the ground truth.
+
+    Skips the occlusion mask and the per-obstacle truth, for loops that only need the images
+    (the closed-loop simulator). Parameters as :func:`render_pair`.
+
+    Returns
+    -------
+    left, right : (H, W, 3) uint8 ndarray
+        BGR images.
+    """
+    v = _render_views(scene, rig, T_world_rig, effects_left, effects_right, preset, seed, supersample)
+    return v.left, v.right
+
+
 def render_pair(scene: Scene, rig: StereoRig, *, T_world_rig=None, effects_left: CameraEffects | None = None,
                 effects_right: CameraEffects | None = None, preset: str | None = None, seed: int = 0,
                 supersample: int = 1) -> RenderedPair:
@@ -1342,46 +2121,9 @@ def render_pair(scene: Scene, rig: StereoRig, *, T_world_rig=None, effects_left:
     -------
     RenderedPair
     """
-    if not isinstance(scene, Scene):
-        raise ValueError(f"scene must be a Scene, got {type(scene).__name__}")
-    if not isinstance(rig, StereoRig):
-        raise ValueError(f"rig must be a StereoRig, got {type(rig).__name__}")
-    if preset is not None:
-        _choice("preset", preset, PRESETS)
-    seed = _int("seed", seed, lo=0)
-    s = _int("supersample", supersample, lo=1, hi=4)
-    for n, e in (("effects_left", effects_left), ("effects_right", effects_right)):
-        if e is not None and not isinstance(e, CameraEffects):
-            raise ValueError(f"{n} must be a CameraEffects, got {type(e).__name__}")
-    T = _check_pose(T_world_rig)
-    floor_y = scene.resolved_floor_y(rig)
-    if preset is not None:
-        pl, pr = preset_effects(preset)
-        effects_left = effects_left or pl
-        effects_right = effects_right or pr
-    effects_left = effects_left or CameraEffects()
-    effects_right = effects_right or CameraEffects()
-    lighting = preset_lighting(preset, scene.lighting)
-
-    parts = _compile(scene, floor_y)
-    R, tw = T[:3, :3], T[:3, 3]
-    half_b = 0.5 * rig.baseline_m
-    cam_l = _Camera(tw + R @ np.array([-half_b, 0.0, 0.0]), R, rig.fx, rig.fy, rig.cx0, rig.cy0)
-    cam_r = _Camera(tw + R @ np.array([half_b, 0.0, 0.0]), R, rig.fx, rig.fy, rig.cx1, rig.cy1)
+    v = _render_views(scene, rig, T_world_rig, effects_left, effects_right, preset, seed, supersample)
+    left, right, t_l, pid_l, parts, T = v.left, v.right, v.t_left, v.pid_left, v.parts, v.T
     W, H = rig.width, rig.height
-    kw = dict(shade=True, lighting=lighting, light_pos=tw, background=scene.background_bgr)
-
-    t_l, pid_l, rad_l = _render_view(parts, cam_l, W, H, s, **kw)
-    _, _, rad_r = _render_view(parts, cam_r, W, H, s, **kw)
-    if s > 1:
-        rad_l = rad_l.reshape(H, s, W, s, 3).mean(axis=(1, 3))
-        rad_r = rad_r.reshape(H, s, W, s, 3).mean(axis=(1, 3))
-        t_l, pid_l, _ = _render_view(parts, cam_l, W, H, 1, shade=False)
-
-    ss = np.random.SeedSequence(seed)
-    rng_l, rng_r = (np.random.default_rng(x) for x in ss.spawn(2))
-    left = _apply_effects(rad_l, effects_left, rig.cx0, rig.cy0, rng_l)
-    right = _apply_effects(rad_r, effects_right, rig.cx1, rig.cy1, rng_r)
 
     depth = t_l  # cameras share the rig's orientation: camera depth == rig-frame z
     labels_of = np.array([p.label for p in parts] + [LABEL_NOTHING], np.int32)
@@ -1391,7 +2133,7 @@ def render_pair(scene: Scene, rig: StereoRig, *, T_world_rig=None, effects_left:
         disp = np.where(valid, rig.focal_baseline / np.where(valid, depth, 1.0) - rig.doffs, np.inf)
     a_left = (np.arange(W) - rig.cx0) / rig.fx
     b_left = -(np.arange(H) - rig.cy0) / rig.fy
-    occluded = _occlusion(parts, cam_r, depth, a_left, b_left, rig.baseline_m, W, H)
+    occluded = v.occlusion(v.cam_right, depth, a_left, b_left, rig.baseline_m, W, H)
 
     # per-obstacle truth
     Ti = np.linalg.inv(T)
@@ -1415,8 +2157,8 @@ def render_pair(scene: Scene, rig: StereoRig, *, T_world_rig=None, effects_left:
 
     return RenderedPair(left=left, right=right, depth_m=depth, disparity_px=disp, label=label,
                         occluded=occluded, obstacles=tuple(obstacles), rig=rig, T_world_rig=T, scene=scene,
-                        preset=preset, seed=seed, supersample=s, effects_left=effects_left,
-                        effects_right=effects_right, lighting=lighting)
+                        preset=preset, seed=v.seed, supersample=v.supersample, effects_left=v.effects_left,
+                        effects_right=v.effects_right, lighting=v.lighting)
 
 
 # ---------------------------------------------------------------------- scene generators

@@ -1,0 +1,61 @@
+"""The simulator's obstacle memory: what counts as in view (both cameras, not hidden)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from quorumstereo.simulate import ObstacleMemory, robot_pose_matrix
+
+VIEW = (math.radians(26), 0.6, 2.5, 0.14)  # half-angle, near, far, half-baseline
+
+
+def test_cells_seen_by_one_camera_only_are_kept():
+    T = robot_pose_matrix(0.0, 0.0, 0.0)
+    # 24 degrees left of the rig's axis at 0.8 m: inside the rig's half-angle, but the right
+    # camera (0.14 m to the right) sees it at 32 degrees, outside its view: no stereo there
+    x, z = -0.8 * math.sin(math.radians(24)), 0.8 * math.cos(math.radians(24))
+    mem = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0)
+    mem.add(np.array([[x, z], [0.0, 1.5]]), 0.0, T_world_rig=T, view=VIEW)
+    mem.add(np.zeros((0, 2)), 1.5, T_world_rig=T, view=VIEW)
+    np.testing.assert_allclose(mem.xz, [[x, z]])  # the straight-ahead cell, unconfirmed, is gone
+    # without the baseline (a single camera at the rig's origin) it would have been dropped too
+    mem2 = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0)
+    mem2.add(np.array([[x, z]]), 0.0, T_world_rig=T, view=VIEW[:3])
+    mem2.add(np.zeros((0, 2)), 1.5, T_world_rig=T, view=VIEW[:3])
+    assert mem2.xz.shape[0] == 0
+
+
+def test_cells_hidden_behind_what_is_seen_now_are_kept():
+    T = robot_pose_matrix(0.0, 0.0, 0.0)
+    mem = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0)
+    behind, beside = [0.0, 2.0], [0.5, 1.5]
+    mem.add(np.array([behind, beside]), 0.0, T_world_rig=T, view=VIEW)
+    front = np.c_[np.linspace(-0.2, 0.2, 9), np.full(9, 1.0)]  # a box front at 1 m hides the first
+    for t in (0.5, 1.0, 1.5, 2.0):
+        mem.add(front, t, T_world_rig=T, view=VIEW)
+    kept = {tuple(np.round(p, 3)) for p in mem.xz}
+    assert (0.0, 2.0) in kept  # hidden: kept
+    assert (0.5, 1.5) not in kept  # in plain view and not seen again: forgotten
+    # out of view cells still expire after duration_s
+    mem.add(np.zeros((0, 2)), 8.0, T_world_rig=robot_pose_matrix(0.0, 0.0, math.pi), view=VIEW)
+    assert mem.xz.shape[0] == 0
+
+
+def test_command_simulate_writes_the_json_as_rooms_finish(tmp_path):
+    import json
+
+    from quorumstereo.rig import StereoRig
+    from quorumstereo.simulate import command_simulate, simulate_rooms
+
+    seen = []
+    res = simulate_rooms(rooms=2, seed=3, moving=0, n_static=(3, 3), rig=StereoRig.seed().scaled(160, 120),
+                         max_steps=2, on_room=lambda r: seen.append(sum(x is not None for x in r["bacteria"])))
+    assert seen == [1, 2] and len(res["bacteria"]) == 2
+    out = tmp_path / "sim.json"
+    assert command_simulate(rooms=2, seed=3, moving=0, static=(3, 3), size="160x120", max_steps=2, json_out=str(out),
+                            quiet=True) == 0
+    doc = json.loads(out.read_text())
+    assert doc["partial"] is False and doc["rooms_done"] == 2 and len(doc["results"]["bacteria"]) == 2
+    assert doc["summary"]["bacteria"]["rooms"] == 2
