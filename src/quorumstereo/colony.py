@@ -38,7 +38,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-from .kernels import LOWEST, _best_two_peaks, _plane_score, _ray_scores, _sobel_texture, _subpixel
+from .kernels import LOWEST, _best_two_peaks, _plane_score, _ray_scores, _sobel_gradient, _sobel_texture, _subpixel
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -392,16 +392,7 @@ def _edge_direction(L0, u, v, out):
     jxy = 0.0
     for j in range(-2, 3):
         for i in range(-2, 3):
-            a = float(L0[v + j - 1, u + i - 1])
-            b = float(L0[v + j - 1, u + i])
-            c = float(L0[v + j - 1, u + i + 1])
-            d = float(L0[v + j, u + i - 1])
-            f = float(L0[v + j, u + i + 1])
-            g = float(L0[v + j + 1, u + i - 1])
-            h = float(L0[v + j + 1, u + i])
-            k = float(L0[v + j + 1, u + i + 1])
-            gx = (c + 2.0 * f + k) - (a + 2.0 * d + g)
-            gy = (g + 2.0 * h + k) - (a + 2.0 * b + c)
+            gx, gy = _sobel_gradient(L0, u + i, v + j)
             jxx += gx * gx
             jyy += gy * gy
             jxy += gx * gy

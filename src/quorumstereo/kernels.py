@@ -221,9 +221,9 @@ def _subpixel(sm, s0, sp):
     return off
 
 
-@njit(cache=True, nogil=True)
-def _sobel_norm(img, u, v):
-    """Sobel gradient norm at pixel ``(u, v)`` (needs a 1-pixel border)."""
+@njit(cache=True, nogil=True, inline="always")
+def _sobel_gradient(img, u, v):
+    """Sobel gradient ``(gx, gy)`` at pixel ``(u, v)`` (needs a 1-pixel border)."""
     a = np.float64(img[v - 1, u - 1])
     b = np.float64(img[v - 1, u])
     c = np.float64(img[v - 1, u + 1])
@@ -232,8 +232,13 @@ def _sobel_norm(img, u, v):
     g = np.float64(img[v + 1, u - 1])
     h = np.float64(img[v + 1, u])
     k = np.float64(img[v + 1, u + 1])
-    gx = (c + 2.0 * f + k) - (a + 2.0 * d + g)
-    gy = (g + 2.0 * h + k) - (a + 2.0 * b + c)
+    return (c + 2.0 * f + k) - (a + 2.0 * d + g), (g + 2.0 * h + k) - (a + 2.0 * b + c)
+
+
+@njit(cache=True, nogil=True)
+def _sobel_norm(img, u, v):
+    """Sobel gradient norm at pixel ``(u, v)`` (needs a 1-pixel border)."""
+    gx, gy = _sobel_gradient(img, u, v)
     return math.sqrt(gx * gx + gy * gy)
 
 

@@ -188,17 +188,16 @@ def _group_stats(pts, uv, conf, keep, parent, min_points, label, stats):
 
 
 @njit(cache=True, nogil=True)
-def _group_all(pts, uv, conf, floor_limit_y, link_m, ref_depth_m, min_points, ids, on_floor, parent, label, st):
-    """Floor mask, linking, group statistics and ids ordered nearest first, in one pass.
+def _group_all(pts, uv, conf, on_floor, link_m, ref_depth_m, min_points, ids, parent, label, st):
+    """Linking, group statistics and ids ordered nearest first, in one pass.
 
-    ``floor_limit_y``: points with ``y`` below it are floor (``-inf``: none). Writes ``ids``
-    (``-1`` none), ``on_floor`` and the first ``ng`` rows of ``st`` in id order; returns ``ng``.
+    ``on_floor`` (:func:`floor_mask`) marks the points that are no obstacle. Writes ``ids``
+    (``-1`` none) and the first ``ng`` rows of ``st`` in id order; returns ``ng``.
     """
     n = pts.shape[0]
     keep = np.empty(n, np.bool_)
     any_kept = False
     for i in range(n):
-        on_floor[i] = pts[i, 1] < floor_limit_y
         keep[i] = (not on_floor[i]) and np.isfinite(pts[i, 0]) and np.isfinite(pts[i, 1]) and np.isfinite(pts[i, 2])
         any_kept = any_kept or keep[i]
         ids[i] = -1
@@ -255,13 +254,12 @@ def group_obstacles(points_in_rig: np.ndarray, uv: np.ndarray, confidence: np.nd
     uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
     conf = np.ascontiguousarray(confidence, dtype=np.float64).reshape(-1)
     ids = np.empty(n, np.int64)
-    on_floor = np.empty(n, np.bool_)
     parent = np.empty(n, np.int64)
     label = np.empty(n, np.int64)
     st = np.empty((n, 16))
-    floor_limit = -np.inf if mount_height_m is None else -float(mount_height_m) + floor_tolerance_m
-    ng = _group_all(pts, uv, conf, floor_limit, float(link_radius_m), float(link_reference_depth_m),
-                    int(min_points), ids, on_floor, parent, label, st) if n else 0
+    on_floor = floor_mask(pts, mount_height_m, tolerance_m=floor_tolerance_m)
+    ng = _group_all(pts, uv, conf, on_floor, float(link_radius_m), float(link_reference_depth_m),
+                    int(min_points), ids, parent, label, st) if n else 0
     obstacles = []
     for k in range(ng):
         c = st[k, 0]
