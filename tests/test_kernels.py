@@ -134,3 +134,20 @@ def test_plane_kernel_recovers_a_sheared_plane():
     assert zncc_ray(L, R, 100, 40, 20, 20, radius=4)[0] < 0.8
     with pytest.raises(ValueError, match="similarity must be one of"):
         plane_score(L, R, 100, 40, 20.0, 0.5, similarity="census")
+
+
+def test_widest_window_fits_the_engine_scratch():
+    """A 31x31 window (the largest the config allows) over a long ray: the column sums need
+    ``n + 2 r`` entries of scratch, and the engine's buffers must hold them."""
+    from quorumstereo.colony import EngineBuffers
+    from quorumstereo.kernels import _ray_scores
+
+    rng = np.random.default_rng(3)
+    R = rng.integers(0, 256, (80, 200), dtype=np.uint8)
+    L = np.roll(R, 12, axis=1)
+    r, d_lo, d_hi = 15, 0, 120
+    buf = EngineBuffers(10, d_hi - d_lo + 1)
+    n = _ray_scores(L, R, 150, 40, 0, d_lo, d_hi, r, 0, buf.scratch, buf.acc)
+    want = slow_zncc(L, R, 150, 40, d_lo, d_hi, r)
+    np.testing.assert_allclose(buf.scratch[:n], want, atol=1e-7)
+    assert int(np.argmax(buf.scratch[:n])) == 12

@@ -414,10 +414,12 @@ def _lone_edge(L0, u, v, p, out):
     The edge direction goes to ``out[0:2]`` (see :func:`_edge_direction`); the two windows
     ``consistency_px`` across the edge must be flat (standard deviation below ``flat_std``).
     """
+    if not p.edge_recruit or p.flat_std <= 0.0:
+        return False
     ui = int(round(u))
     vi = int(round(v))
     _edge_direction(L0, ui, vi, out)
-    if not p.edge_recruit or p.flat_std <= 0.0 or out[2] < EDGE_COHERENCE:
+    if out[2] < EDGE_COHERENCE:
         return False
     nu = -out[1]  # across the edge
     nv = out[0]
@@ -1066,7 +1068,7 @@ class EngineBuffers:
         self.stats = np.zeros(N_STATS)
         n = max(int(max_disp_span) + 8, 64)
         self.scratch = np.zeros(n)
-        self.acc = np.zeros((3, n), np.float32)
+        self.acc = np.zeros((3, n + 32), np.float32)  # room for the column sums of windows up to 31 px
         self.work = np.zeros((agents, 10))
         self.barren = np.zeros(BARREN_GRID)
 

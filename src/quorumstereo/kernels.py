@@ -51,9 +51,14 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
 
     Writes ``out[k]`` for the integer disparity ``d_lo + k``, ``k = 0 .. d_hi - d_lo``;
     returns the number of values written. Scores outside either image are ``LOWEST``.
-    ``acc`` is a ``(3, n)`` float32 scratch. The window sums are integers below 2**24 (for
-    windows up to 15x15), so float32 holds them exactly; the loop over disparities is
-    innermost and contiguous in the right image's row, which the compiler vectorises.
+    ``acc`` is a ``(3, n + 2 r)`` float32 scratch. Five candidates (the short scans of
+    chemotaxis and the tests) take a register path (:func:`_ray5`). Longer scans share the
+    right image's column sums: the sums of ``R`` and ``R**2`` over the window's rows are taken
+    once per column (``n + 2 r`` columns), and each candidate's window sums slide along them,
+    so only the cross term ``sum L R`` costs a multiply per pixel and candidate. The loop over
+    candidates is innermost and contiguous in the right image's row, which the compiler
+    vectorises. Every sum is an integer, exact in float32 below 2**24; the cross term of
+    windows wider than 15x15 is summed row by row in float64.
     """
     H, W = L.shape
     n = d_hi - d_lo + 1
@@ -73,37 +78,60 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     if m == 5 and n == 5:
         _ray5(L, R, u, v, vr, u - d_lo - 4, r, mode, out)
         return n
-    sR = acc[0]
-    sR2 = acc[1]
+    w = 2 * r + 1
+    nc = m + 2 * r  # right columns under the candidates' windows
+    colR = acc[0]
+    colR2 = acc[1]
     sLR = acc[2]
+    for c in range(nc):
+        colR[c] = 0.0
+        colR2[c] = 0.0
+    # windows wider than 15x15 could take the cross term past 2**24: each row's part (exact
+    # in float32) is then added to a float64 sum kept in ``out``
+    wide = w > 15
     for t in range(m):
-        sR[t] = 0.0
-        sR2[t] = 0.0
         sLR[t] = 0.0
+        if wide:
+            out[k1 - t] = 0.0
     sL = 0.0
     sL2 = 0.0
     cmin = u - d_lo - k1  # right column of the window centre for candidate k1
     for j in range(-r, r + 1):
         rowL = L[v + j]
         rowR = R[vr + j]
+        # a slice, so the candidate index is provably non-negative: without the
+        # negative-index wraparound the compiler vectorises these loops (2-4x faster)
+        cols = rowR[cmin - r:cmin - r + nc]
+        for c in range(nc):
+            b = np.float32(cols[c])
+            colR[c] += b
+            colR2[c] += b * b
         for i in range(-r, r + 1):
             a = np.float32(rowL[u + i])
             sL += a
             sL2 += a * a
-            # a slice, so the candidate index is provably non-negative: without the
-            # negative-index wraparound the compiler vectorises this loop (2-4x faster)
             seg = rowR[cmin + i:cmin + i + m]
             for t in range(m):
-                b = np.float32(seg[t])
-                sR[t] += b
-                sR2[t] += b * b
-                sLR[t] += a * b
-    N = float((2 * r + 1) * (2 * r + 1))
+                sLR[t] += a * np.float32(seg[t])
+        if wide:
+            for t in range(m):
+                out[k1 - t] += float(sLR[t])
+                sLR[t] = 0.0
+    N = float(w * w)
     sL = float(sL)
     sL2 = float(sL2)
     varL = N * sL2 - sL * sL
+    r1 = 0.0
+    r2 = 0.0
+    for c in range(w):
+        r1 += float(colR[c])
+        r2 += float(colR2[c])
     for t in range(m):
-        out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, float(sR[t]), float(sR2[t]), float(sLR[t]))
+        if t > 0:  # slide the window one column right
+            r1 += float(colR[t + w - 1]) - float(colR[t - 1])
+            r2 += float(colR2[t + w - 1]) - float(colR2[t - 1])
+        lr = out[k1 - t] if wide else float(sLR[t])
+        out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, r1, r2, lr)
     return n
 
 
@@ -326,7 +354,7 @@ def zncc_ray(left, right, u, v, d_lo, d_hi, *, radius=4, dv=0, similarity="zncc"
     right = np.ascontiguousarray(right, dtype=np.uint8)
     n = int(d_hi) - int(d_lo) + 1
     out = np.empty(max(n, 0), np.float64)
-    acc = np.empty((3, max(n, 1)), np.float32)
+    acc = np.empty((3, max(n, 1) + 2 * int(radius)), np.float32)
     _ray_scores(left, right, int(u), int(v), int(dv), int(d_lo), int(d_hi), int(radius),
                 SIMILARITIES[similarity], out, acc)
     return out
