@@ -74,3 +74,40 @@ def test_gathered_points_match_the_numpy_triangulation():
     np.testing.assert_array_equal(fit, np.clip(buf.bfit[sel], 0.0, 1.0))
     np.testing.assert_allclose(pts, scene.rig.triangulate(uv, disp), rtol=1e-12, atol=1e-12)
     np.testing.assert_array_equal(res.points, pts)
+
+
+def _components_brute_force(pts, keep, link_m, ref_m):
+    """The obvious version: every pair, then a flood fill; labels are each component's least index."""
+    n = len(pts)
+    r = link_m * np.maximum(1.0, pts[:, 2] / ref_m)
+    d = np.linalg.norm(pts[:, None, :] - pts[None, :, :], axis=2)
+    adj = (d < np.maximum(r[:, None], r[None, :])) & keep[:, None] & keep[None, :]
+    label = np.arange(n)
+    for i in range(n):
+        if not keep[i] or label[i] != i:
+            continue
+        stack = [i]
+        while stack:
+            k = stack.pop()
+            for j in np.flatnonzero(adj[k]):
+                if label[j] == j and j != i and j > i:
+                    label[j] = i
+                    stack.append(j)
+    return label
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_linking_matches_every_pair(seed):
+    from quorumstereo.obstacles import _link_components
+
+    rng = np.random.default_rng(seed)
+    # dense blobs (hundreds of points within one radius), sparse scatter, far points
+    blobs = [rng.normal(c, s, (k, 3)) for c, s, k in
+             [((0.0, 0.0, 1.0), 0.05, 150), ((0.6, 0.2, 2.4), 0.15, 80), ((-1.0, 0.5, 2.9), 0.3, 40)]]
+    pts = np.concatenate(blobs + [rng.uniform((-1.5, -0.5, 0.3), (1.5, 1.5, 3.0), (60, 3))])
+    pts = pts[rng.permutation(len(pts))]
+    keep = rng.random(len(pts)) > 0.1
+    parent = np.empty(len(pts), np.int64)
+    _link_components(pts, keep, 0.25, 1.5, parent)
+    want = _components_brute_force(pts, keep, 0.25, 1.5)
+    np.testing.assert_array_equal(parent, want)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -87,38 +88,103 @@ def _find(parent, i):
 
 @njit(cache=True, nogil=True)
 def _link_components(pts, keep, link_m, ref_depth_m, parent):
-    """Union-find over points closer than a depth-scaled radius; writes ``parent``.
+    """Connected components of the kept points; writes ``parent`` (each point's component
+    root: the least index in it).
 
-    Points are swept in order of depth, so a pair is only examined when their depths are
-    closer than the largest radius.
+    Points ``i`` and ``j`` are linked when closer than ``max(radius_i, radius_j)``, the radius
+    ``link_m * max(1, z / ref_depth_m)`` growing with depth. The points are binned in cubes of
+    side ``link_m / sqrt(3)``, so two points in one cube are always linked; then only pairs of
+    cubes near enough to hold a link are examined, each until its first link. A dense obstacle
+    (hundreds of points within one radius) costs about one pass, not every pair.
     """
     n = pts.shape[0]
-    radius = np.empty(n)
     for i in range(n):
         parent[i] = i
-        radius[i] = link_m * max(1.0, pts[i, 2] / ref_depth_m)
-    order = np.argsort(pts[:, 2])
-    for a in range(n):
-        i = order[a]
-        if not keep[i]:
-            continue
-        for b in range(a + 1, n):
-            j = order[b]
-            dz = pts[j, 2] - pts[i, 2]
-            if dz >= radius[j]:  # radius grows with depth: no later point can be closer
-                break
-            if not keep[j]:
-                continue
-            r = max(radius[i], radius[j])
-            dx = pts[i, 0] - pts[j, 0]
-            dy = pts[i, 1] - pts[j, 1]
-            if dx * dx + dy * dy + dz * dz < r * r:
-                ra = _find(parent, i)
-                rb = _find(parent, j)
-                if ra != rb:
-                    parent[max(ra, rb)] = min(ra, rb)
+    nk = 0
     for i in range(n):
-        parent[i] = _find(parent, i)
+        if keep[i]:
+            nk += 1
+    if nk == 0:
+        return
+    side = link_m / math.sqrt(3.0)
+    idx = np.empty(nk, np.int64)
+    key = np.empty(nk, np.int64)
+    cell = np.empty((nk, 3), np.int64)
+    radius = np.empty(nk)
+    k = 0
+    for i in range(n):
+        if keep[i]:
+            idx[k] = i
+            k += 1
+    B = 1 << 20  # cube coordinates within +-2**19 cubes (over 50 km at 0.14 m)
+    for k in range(nk):
+        i = idx[k]
+        for c in range(3):
+            cell[k, c] = int(math.floor(pts[i, c] / side))
+        key[k] = ((cell[k, 0] + B // 2) * B + (cell[k, 1] + B // 2)) * B + (cell[k, 2] + B // 2)
+        radius[k] = link_m * max(1.0, pts[i, 2] / ref_depth_m)
+    order = np.argsort(key, kind="mergesort")
+    # runs of one key are cubes
+    start = np.empty(nk + 1, np.int64)
+    nc = 0
+    for a in range(nk):
+        if a == 0 or key[order[a]] != key[order[a - 1]]:
+            start[nc] = a
+            nc += 1
+    start[nc] = nk
+    croot = np.empty(nc, np.int64)
+    rmax = np.zeros(nc)
+    for c in range(nc):
+        croot[c] = c
+        for a in range(start[c], start[c + 1]):
+            rmax[c] = max(rmax[c], radius[order[a]])
+    r_all = 0.0
+    for c in range(nc):
+        r_all = max(r_all, rmax[c])
+    for c in range(nc):
+        ka = order[start[c]]
+        for e in range(c + 1, nc):
+            kb = order[start[e]]
+            if (cell[kb, 0] - cell[ka, 0] - 1) * side >= r_all:
+                break  # cubes are in order of x: none further on can hold a link
+            # least distance between the two cubes
+            g2 = 0.0
+            for q in range(3):
+                gap = max(abs(cell[ka, q] - cell[kb, q]) - 1, 0) * side
+                g2 += gap * gap
+            rr = max(rmax[c], rmax[e])
+            if g2 >= rr * rr:
+                continue
+            ra = _find(croot, c)
+            rb = _find(croot, e)
+            if ra == rb:
+                continue
+            linked = False
+            for a in range(start[c], start[c + 1]):
+                i = idx[order[a]]
+                for b in range(start[e], start[e + 1]):
+                    j = idx[order[b]]
+                    r = max(radius[order[a]], radius[order[b]])
+                    dx = pts[i, 0] - pts[j, 0]
+                    dy = pts[i, 1] - pts[j, 1]
+                    dz = pts[i, 2] - pts[j, 2]
+                    if dx * dx + dy * dy + dz * dz < r * r:
+                        linked = True
+                        break
+                if linked:
+                    break
+            if linked:
+                croot[max(ra, rb)] = min(ra, rb)
+    # each point's root: the least point index of its component
+    least = np.full(nc, n, np.int64)
+    for c in range(nc):
+        rc = _find(croot, c)
+        for a in range(start[c], start[c + 1]):
+            least[rc] = min(least[rc], idx[order[a]])
+    for c in range(nc):
+        rc = _find(croot, c)
+        for a in range(start[c], start[c + 1]):
+            parent[idx[order[a]]] = least[rc]
 
 
 def robust_nearest(z: np.ndarray) -> float:
