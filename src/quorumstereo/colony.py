@@ -231,6 +231,24 @@ def _peak_sub(Lp, Rp, lev, u, v, dv, dc, half, r, floor_s, p, scratch, acc, stat
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _right_ray_best(Lp, Rp, lev, u_right, v, d_lo, r, p, scratch, acc, stats):
+    """The best match of right pixel ``(u_right, v)`` (full resolution) along its ray at level
+    ``lev``, over disparities ``d_lo .. p.d_max``: ``(disparity in level-``lev`` pixels, score)``,
+    the score :data:`LOWEST` when no window fits."""
+    s = 1 << lev
+    dvt = int(round(p.dv / s))
+    lo = int(math.floor(d_lo / s))
+    hi = min(int(math.ceil(p.d_max / s)), lo + scratch.shape[0] - 1)
+    n = _lvl_scores(Lp, Rp, lev, True, int(round(_to_level(u_right, s))), int(round(_to_level(v, s))) + dvt,
+                    -dvt, -hi, -lo, r, p.mode, scratch, acc)
+    stats[ST_EVALS] += n
+    if n <= 0:
+        return 0.0, LOWEST
+    best, s1, s2 = _best_two_peaks(scratch, n, 1)
+    return float(hi - best), s1
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _fits(u_left, u_right, lev, r, W):
     """Whether windows of half-size ``r`` at level ``lev`` around full-resolution columns
     ``u_left`` (left image) and ``u_right`` (right image) lie inside images ``W`` wide."""
@@ -321,16 +339,8 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         if p.p_entry > 0.0:
             while lt > 1 and not _fits(u0, u0 - d0, lt, p.r_coarse, W):
                 lt -= 1
-        st_ = 1 << lt
-        ut = int(round(_to_level(u0 - d0, st_)))
-        vt = int(round(_to_level(v0, st_)))
-        dvt = int(round(p.dv / st_))
-        lo = int(math.floor(p.d_guard / st_))
-        hi = min(int(math.ceil(p.d_max / st_)), lo + scratch.shape[0] - 1)
-        n = _lvl_scores(Lp, Rp, lt, True, ut, vt + dvt, -dvt, -hi, -lo, p.r_coarse, p.mode, scratch, acc)
-        stats[ST_EVALS] += n
-        best, t1, t2 = _best_two_peaks(scratch, n, 1)
-        if t1 <= LOWEST or abs((hi - best) - d0 / st_) > 1.5:
+        dt, t1 = _right_ray_best(Lp, Rp, lt, u0 - d0, v0, p.d_guard, p.r_coarse, p, scratch, acc, stats)
+        if t1 <= LOWEST or abs(dt - d0 / (1 << lt)) > 1.5:
             return False, conf
     db, sb = _peak_near(Lp, Rp, lev, True, urk, vk + dvk, -dvk, -dc, 2, r, p, scratch, acc, stats)
     if sb <= LOWEST or abs(-db - dk) > max(tol, 0.75):
@@ -538,21 +548,11 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
             if _sobel_texture(R0, int(round(ur)), int(round(v)) + p.dv) < p.texture_min:
                 continue
             lev = top if ur >= margin else _fit_level(ur, p, W)
-            st = 1 << lev
             r = p.r_coarse if lev > 0 else p.r_fine
-            dvt = int(round(p.dv / st))
-            lo = int(math.floor(p.d_min / st))
-            hi = min(int(math.ceil(p.d_max / st)), lo + scratch.shape[0] - 1)
-            ut = int(round(_to_level(ur, st)))
-            vt = int(round(_to_level(v, st)))
-            n = _lvl_scores(Lp, Rp, lev, True, ut, vt + dvt, -dvt, -hi, -lo, r, p.mode, scratch, acc)
-            stats[ST_EVALS] += n
-            if n <= 0:
-                continue
-            best, s1, s2 = _best_two_peaks(scratch, n, 1)
+            dt, s1 = _right_ray_best(Lp, Rp, lev, ur, v, p.d_min, r, p, scratch, acc, stats)
             if s1 <= LOWEST:
                 continue
-            u = ur + (hi - best) * st
+            u = ur + dt * (1 << lev)
             if not (margin <= u <= W - 1 - margin):
                 continue
         else:
