@@ -232,12 +232,18 @@ class Locator:
             if g.size:
                 o = np.argsort(g, kind="stable")
                 gs = g[o]
-                start = np.r_[0, np.flatnonzero(gs[1:] != gs[:-1]) + 1]
-                size = np.diff(np.r_[start, gs.size])
-                rank[o] = np.arange(gs.size) - np.repeat(start, size)
-            order = by_fit[np.lexsort((np.arange(g.size), rank))]
+                new_group = np.empty(gs.size, bool)
+                new_group[0] = True
+                np.not_equal(gs[1:], gs[:-1], out=new_group[1:])
+                # rank within its group: position minus the position where the group starts
+                first = np.maximum.accumulate(np.where(new_group, np.arange(gs.size), 0))
+                rank[o] = np.arange(gs.size) - first
+            order = by_fit[np.argsort(rank, kind="stable")]
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
-            seeds = np.c_[uv[keep], d[keep]][order][:n_max]
+            sel = order[:n_max]
+            seeds = np.empty((sel.size, 3))
+            seeds[:, :2] = uv[keep][sel]
+            seeds[:, 2] = d[keep][sel]
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
