@@ -171,3 +171,67 @@ def test_motion_policy_hysteresis_and_points():
     assert cmd.reason.obstacle_id == 0
     with pytest.raises(TypeError, match="PolicyConfig"):
         MotionPolicy(config={})
+
+
+def _line(a, b, step=0.04):
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    n = max(2, int(math.ceil(np.linalg.norm(b - a) / step)) + 1)
+    return a + np.linspace(0, 1, n)[:, None] * (b - a)
+
+
+def test_route_through_a_gap_off_to_the_side():
+    # a wall across the way 1.5 m ahead, its only gap 1.3 m to the right (x > 0 is the right);
+    # the goal straight ahead beyond it; the robot at the world origin facing +z (rig = world)
+    wall = np.vstack([_line((-4.0, 1.5), (1.0, 1.5)), _line((1.7, 1.5), (4.0, 1.5))])
+    T = np.eye(4)
+    cfg = PolicyConfig(goal_xz_m=(0.0, 4.0))
+    cmd = MotionPolicy(cfg).command(map_xz=wall, T_world_rig=T, t_ns=0)
+    assert cmd.reason.goal_bearing_rad < -math.radians(20)  # steers by the route: to the right, to the gap
+    assert cmd.heading_rad < -math.radians(20) and cmd.angular_rps < 0
+    assert cmd.reason.route is not None and "route around" in cmd.reason.route and "mapped obstacle" in cmd.reason.route
+    assert cmd.reason.text.startswith(cmd.reason.route) and cmd.to_dict()["reason"]["route"] == cmd.reason.route
+    # without the planner, the straight bearing: the goal is dead ahead and the wall still 1.5 m off
+    straight = MotionPolicy(cfg.replace(plan_every_s=0.0)).command(map_xz=wall, T_world_rig=T, t_ns=0)
+    assert straight.reason.route is None and abs(straight.reason.goal_bearing_rad) < 1e-9
+    assert abs(straight.heading_rad) < math.radians(15)
+
+
+def test_route_out_of_a_u_trap_and_no_route():
+    # the robot inside a U open behind it, the goal beyond the U's bottom
+    u = np.vstack([_line((-0.8, 1.2), (0.8, 1.2)), _line((-0.8, -0.6), (-0.8, 1.2)), _line((0.8, -0.6), (0.8, 1.2))])
+    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0)))
+    cmd = pol.command(map_xz=u, T_world_rig=np.eye(4), t_ns=0)
+    assert abs(cmd.reason.goal_bearing_rad) > math.radians(100)  # back out first
+    assert pol.plan.found and pol.plan.path_xz[:, 1].min() < -0.6
+    assert cmd.linear_mps <= 0.05  # turns (nearly) in place rather than drive into the bottom
+    # boxed in all round: no route, and the command says so (steering by the goal's bearing)
+    box4 = np.vstack([u, _line((-0.8, -0.6), (0.8, -0.6))])
+    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0)))
+    cmd = pol.command(map_xz=box4, T_world_rig=np.eye(4), t_ns=0)
+    assert not pol.plan.found and cmd.reason.route.startswith("no path")
+    assert abs(cmd.reason.goal_bearing_rad) < 1e-9 and "no path" in cmd.reason.text
+    # replanning happens every plan_every_s, not every frame
+    first = pol.plan
+    pol.command(map_xz=box4, T_world_rig=np.eye(4), t_ns=50_000_000)
+    assert pol.plan is first
+    pol.command(map_xz=box4, T_world_rig=np.eye(4), t_ns=250_000_000)
+    assert pol.plan is not first
+
+
+def test_footprint_keeps_clear_of_what_has_left_the_view():
+    # a box side just left of the robot, beside and behind the cameras (only the map knows it);
+    # the goal lies ahead-left: a forward arc to the left would sweep the robot's side into it
+    side = _line((-0.29, -0.4), (-0.29, 0.12))
+    cfg = PolicyConfig()
+    blind = decide(config=cfg, goal_bearing_rad=math.radians(20))
+    assert blind.linear_mps > 0.3 and blind.angular_rps > 0.3  # not knowing it: a full-speed arc left
+    cmd = decide(map_xz=side, config=cfg, goal_bearing_rad=math.radians(20))
+    assert cmd.linear_mps < blind.linear_mps
+    # the arc it drives keeps the footprint (radius 0.2 m) clear of every mapped point
+    from quorumstereo.policy import _arc_points
+
+    ts = np.linspace(0.05, cfg.arc_horizon_s, 20)
+    c = _arc_points(cmd.linear_mps, cmd.angular_rps, ts)
+    d = np.hypot(c[:, None, 0] - side[None, :, 0], c[:, None, 1] - side[None, :, 1]).min()
+    assert d >= 0.5 * cfg.robot_width_m
+    assert cmd.reason.source == "map"

@@ -181,3 +181,18 @@ def test_command_simulate_errors():
         command_simulate(rooms=1, size="320by240")
     with pytest.raises(ValueError, match=r"\.mp4, \.avi or \.gif"):
         command_simulate(rooms=1, video="out.mkv")
+
+
+def test_reached_is_judged_on_the_true_pose():
+    # a policy that believes the goal reached 1 m short of it: it stops there; the truth is not the goal
+    rig = StereoRig.seed().scaled(160, 120)
+    room = _hand_made_room(5, [], goal=(0.0, 2.2))
+    from quorumstereo.policy import PolicyConfig
+
+    res = simulate_room(room, rig=rig, max_steps=150, stream=False, policy_config=PolicyConfig(goal_tolerance_m=1.0))
+    assert not res.reached and res.believed_reached
+    assert 0.9 <= res.final_distance_m <= 1.1 and res.collisions == 0
+    assert res.steps < 150  # the room ends once the robot waits at its believed goal
+    # the same room with the policy's usual tolerance reaches the goal for real
+    res = simulate_room(room, rig=rig, max_steps=150, stream=False)
+    assert res.reached and not res.believed_reached and res.final_distance_m <= 0.3

@@ -38,6 +38,14 @@ straight corridor within ``stop_distance_m``: the policy never drives forward in
 knows of. :class:`MotionPolicy`, given poses and times, also notices when the robot makes no
 progress to its goal for ``stuck_time_s`` and escapes to a side for a while.
 
+With a pose and a goal point, :class:`MotionPolicy` does not steer by the goal's straight
+bearing but by a route: every ``plan_every_s`` it searches a path to the goal on a grid of all
+the points it knows (this frame's and the map's, in the world frame; unknown space is free) with
+:class:`quorumstereo.planner.GridPlanner`, and steers at the path's next point (up to
+``plan_lookahead_m`` ahead). The heading search above then runs about that bearing, so what is
+in view still decides the way; the command's :attr:`Reason.route` says what the route bends
+round (or that there is none: the known points close the way, and the straight bearing is used).
+
 :func:`safety_status` is the stop/go output alone (danger within ``danger_distance_m`` in the
 corridor, and separately in a zone on each side), for robots that only need a brake.
 """
@@ -127,7 +135,8 @@ class PolicyConfig:
         Goal point ``(x, z)`` in the world frame (the frame of ``T_world_rig``, whose ``x-z``
         plane is the floor's); with a pose, the policy steers to it and stops there.
     goal_tolerance_m : float
-        Distance at which the goal point is reached.
+        Distance at which the goal point is reached (by the pose given: aim tighter than the
+        tolerance a judge of the true position allows, for the odometry drifts).
 
     Search over headings
     --------------------
@@ -171,6 +180,27 @@ class PolicyConfig:
         (0: never). It then steers for ``escape_time_s`` (longer each time) to a heading 80
         degrees to the side of the goal's, the more open side first, then alternating.
     stuck_progress_m, escape_time_s : float
+
+    Route (:class:`MotionPolicy` with a pose and a goal point)
+    ---------------------------------------------------------
+    plan_every_s : float
+        Every this often a path to the goal is searched on a grid of the known points
+        (:class:`quorumstereo.planner.GridPlanner`, unknown space free), and the policy steers
+        by the bearing of a point of that path instead of the goal's straight bearing (0: never,
+        straight bearing only). Without a path (the known points close the way), the straight
+        bearing, and the command says so.
+    plan_clearance_m : float
+        The path keeps the robot's centre at least this far from every known point. Keep it
+        at least ``robot_width_m / 2 + narrow_margin_m``, the narrowest corridor the reactive
+        layer drives through: a route through a gap the reactive layer refuses leaves the robot
+        turning to and fro in front of it.
+    plan_comfort_m : float
+        Paths prefer to keep this far from points (between the two, cells cost more).
+    plan_lookahead_m : float
+        The point steered at lies up to this far from the robot: among the points a straight
+        segment reaches without entering the clearance, the one of least length plus cost to
+        go (:meth:`quorumstereo.planner.Plan.carrot`); a heading then need only be free to that
+        point (at least 0.5 m) to be admitted.
     """
 
     robot_width_m: float = 0.40
@@ -189,7 +219,7 @@ class PolicyConfig:
     back_off_mps: float = 0.10
     goal_bearing_rad: float = 0.0
     goal_xz_m: tuple[float, float] | None = None
-    goal_tolerance_m: float = 0.25
+    goal_tolerance_m: float = 0.15
     heading_step_deg: float = 5.0
     lookahead_m: float = 1.8
     admit_distance_m: float = 1.0
@@ -200,10 +230,14 @@ class PolicyConfig:
     forward_action_deg: float = 15.0
     narrow_margin_m: float = 0.05
     arc_horizon_s: float = 1.0
-    arc_margin_m: float = 0.04
+    arc_margin_m: float = 0.06
     stuck_time_s: float = 10.0
     stuck_progress_m: float = 0.3
     escape_time_s: float = 5.0
+    plan_every_s: float = 0.2
+    plan_clearance_m: float = 0.25
+    plan_comfort_m: float = 0.45
+    plan_lookahead_m: float = 1.2
 
     def __post_init__(self) -> None:
         for f in fields(self):
@@ -211,7 +245,8 @@ class PolicyConfig:
                 continue
             positive = f.name not in ("goal_bearing_rad", "floor_tolerance_m", "safety_margin_m", "shortfall_weight",
                                       "hysteresis_deg", "back_off_distance_m", "side_zone_m", "narrow_margin_m",
-                                      "arc_horizon_s", "arc_margin_m", "stuck_time_s", "overhead_margin_m")
+                                      "arc_horizon_s", "arc_margin_m", "stuck_time_s", "overhead_margin_m",
+                                      "plan_every_s")
             lo = None if f.name == "goal_bearing_rad" else 0.0
             object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), lo=lo, positive=positive))
         if self.goal_xz_m is not None:
@@ -229,6 +264,9 @@ class PolicyConfig:
             raise ValueError("floor_tolerance_m must be smaller than robot_height_m")
         if self.heading_step_deg > 45:
             raise ValueError(f"heading_step_deg must be in (0, 45]; got {self.heading_step_deg}")
+        if self.plan_comfort_m < self.plan_clearance_m:
+            raise ValueError(f"plan_comfort_m ({self.plan_comfort_m}) must not be smaller than plan_clearance_m "
+                             f"({self.plan_clearance_m})")
         if self.narrow_margin_m > self.safety_margin_m:
             raise ValueError(f"narrow_margin_m ({self.narrow_margin_m}) must not exceed safety_margin_m "
                              f"({self.safety_margin_m})")
@@ -287,6 +325,10 @@ class Reason:
     gap_rad : (float, float) or None
         The run of clear headings the chosen one belongs to, ``(right end, left end)``.
     goal_bearing_rad : float
+        The bearing steered by: the goal's, or that of the planned route's next point.
+    route : str or None
+        The planned route behind ``goal_bearing_rad``, when there is one (its length, the
+        obstacle it bends around), or why there is none.
     """
 
     kind: str
@@ -297,9 +339,10 @@ class Reason:
     heading_rad: float = 0.0
     gap_rad: tuple[float, float] | None = None
     goal_bearing_rad: float = 0.0
+    route: str | None = None
 
     def to_dict(self) -> dict:
-        return {"kind": self.kind, "text": self.text,
+        return {"kind": self.kind, "text": self.text, "route": self.route,
                 "obstacle_id": None if self.obstacle_id is None else int(self.obstacle_id),
                 "source": self.source, "distance_m": _fin(self.distance_m),
                 "heading_rad": _fin(self.heading_rad) or 0.0,
@@ -620,13 +663,26 @@ def decide(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=No
 
 
 def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig=None,
-               previous_heading_rad=None, t_ns=None) -> Command:
+               previous_heading_rad=None, t_ns=None, route=None) -> Command:
+    """The policy on 2D points. ``route``: ``(bearing rad, note, distance m)`` of the planned
+    route's next point, steered by instead of the goal's straight bearing (the goal point still
+    decides when it is reached); a heading need only be free to that point (at least 0.5 m) to
+    be admitted. A bearing of ``None``: no route (the note says why)."""
     safety = _safety_from_xz(xz, tag, cfg)
     goal_dist = None
+    route_note = None
+    admit = cfg.admit_distance_m
     if goal_bearing_rad is not None:
         theta_goal = float(_num("goal_bearing_rad", goal_bearing_rad))
     elif cfg.goal_xz_m is not None and T_world_rig is not None:
         theta_goal, goal_dist = goal_bearing(cfg.goal_xz_m, T_world_rig)
+        if route is not None and goal_dist > cfg.goal_tolerance_m:
+            if route[0] is not None:
+                theta_goal = float(route[0])
+                # the planner found the straight way to its next point free (with the narrow
+                # margin): a heading need only be free that far to be admitted
+                admit = min(admit, max(0.5, float(route[2])))
+            route_note = route[1]
     else:
         theta_goal = cfg.goal_bearing_rad
     theta_goal = float(_wrap(theta_goal))
@@ -646,13 +702,13 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     need = cfg.lookahead_m if goal_dist is None else min(cfg.lookahead_m, goal_dist + 0.05)
     cap = max(cfg.lookahead_m, cfg.slow_distance_m)
     free, lim = _free_distances(xz, headings, c, cap)
-    clear = free >= min(need, cfg.admit_distance_m) - 1e-9  # admissible headings
+    clear = free >= min(need, admit) - 1e-9  # admissible headings
     narrow = False
     if not clear.any() and cfg.narrow_margin_m < cfg.safety_margin_m:
         # no heading clear with the full margin: a narrow gap the robot still fits through
         c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
         free_n, lim_n = _free_distances(xz, headings, c_n, cap)
-        clear_n = free_n >= min(need, cfg.admit_distance_m) - 1e-9
+        clear_n = free_n >= min(need, admit) - 1e-9
         if clear_n.any():
             c, free, lim, clear, narrow = c_n, free_n, lim_n, clear_n, True
     full = free >= need - 1e-9
@@ -707,6 +763,9 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     w = float(np.clip(cfg.turn_gain * theta, -cfg.max_angular_rps, cfg.max_angular_rps))
     if kind == "blocked" and abs(w) < 0.3 * cfg.max_angular_rps:
         w = math.copysign(0.3 * cfg.max_angular_rps, theta if theta != 0 else (theta_goal or 1.0))
+    if (previous_heading_rad is not None and abs(theta) > math.radians(135) and abs(previous_heading_rad) > math.pi / 2
+            and theta * previous_heading_rad < 0):
+        w = -w  # a heading behind, just across +-180 deg from the last one: keep turning the same way
     # the arc the command drives must keep clear of every known point
     v_arc, j_arc = _arc_safe_speed(xz, v, w, cfg)
     arc_cause = None
@@ -797,6 +856,8 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         reason = Reason("clear", f"path to the goal clear (heading {_deg(theta)}{', a narrow gap' if narrow else ''})",
                         heading_rad=theta, gap_rad=gap,
                         goal_bearing_rad=theta_goal, distance_m=None if nearest is None else nearest)
+    if route_note is not None:
+        reason = replace(reason, text=f"{route_note}; {reason.text}", route=route_note)
     return Command(float(v), float(w), action, reason, safety, theta, t_ns)
 
 
@@ -820,6 +881,7 @@ class MotionPolicy:
         self.config = PolicyConfig() if config is None else config
         if not isinstance(self.config, PolicyConfig):
             raise TypeError(f"config must be a PolicyConfig, got {type(self.config).__name__}")
+        self._planner = None
         self.reset()
 
     def reset(self) -> None:
@@ -832,14 +894,63 @@ class MotionPolicy:
         self._escape = None  # (world heading, until time s, side)
         self._escapes = 0
         self._last_side = 0
+        self._plan = None  # the last route (quorumstereo.planner.Plan), and when it was planned
+        self._plan_t = None
 
-    def _escape_bearing(self, xz, T: np.ndarray, yaw: float, t_s: float) -> tuple[float, str] | None:
-        """The goal bearing to steer by while escaping (rig frame), or ``None``: not stuck."""
+    @property
+    def plan(self):
+        """The last planned route (:class:`quorumstereo.planner.Plan`, world frame), or ``None``."""
+        return self._plan
+
+    def _route(self, xz: np.ndarray, tag: np.ndarray, T: np.ndarray, t_s: float | None):
+        """``(bearing in the rig frame, note, distance)`` of the next point of a path to the goal, or
+        ``None`` (no planning)."""
+        cfg = self.config
+        if cfg.plan_every_s <= 0 or cfg.goal_xz_m is None:
+            return None
+        pos = T[[0, 2], 3]
+        if (self._plan is None or t_s is None or self._plan_t is None or t_s - self._plan_t >= cfg.plan_every_s - 1e-9
+                or t_s < self._plan_t):
+            if self._planner is None:
+                from .planner import GridPlanner
+
+                self._planner = GridPlanner(clearance_m=cfg.plan_clearance_m, comfort_m=cfg.plan_comfort_m)
+            world = xz[:, 0:1] * T[[0, 2], 0][None, :] + xz[:, 1:2] * T[[0, 2], 2][None, :] + pos[None, :]
+            self._plan = self._planner.plan(world, pos, cfg.goal_xz_m, previous=self._plan)
+            self._plan_t = t_s
+        plan = self._plan
+        if not plan.found:
+            return None, f"{plan.reason}: steering by the goal's bearing", None
+        carrot = plan.carrot(pos, cfg.plan_lookahead_m)
+        bearing, dist = goal_bearing(carrot, T)
+        if not plan.detour:
+            return bearing, None, dist
+        note = f"{plan.reason}"
+        if plan.nearest_xz is not None:
+            # what the route bends around: the nearest known point, and what it is
+            rel = plan.nearest_xz - pos
+            loc = np.array([rel @ T[[0, 2], 0], rel @ T[[0, 2], 2]])  # in the rig frame
+            k = int(np.argmin(np.hypot(xz[:, 0] - loc[0], xz[:, 1] - loc[1]))) if xz.shape[0] else -1
+            what = _what(int(tag[k])) if k >= 0 else "a known point"
+            note += f", passing {plan.nearest_m:.2f} m from {what} at ({loc[0]:+.2f}, {loc[1]:.2f}) m"
+        return bearing, note + f", steering to {_deg(bearing)}", dist
+
+    def _escape_bearing(self, xz, T: np.ndarray, yaw: float, t_s: float,
+                        route_bearing: float | None = None) -> tuple[float, str] | None:
+        """The goal bearing to steer by while escaping (rig frame), or ``None``: not stuck.
+
+        Progress is measured along the planned route when there is one (a detour that leads
+        away from the goal is progress), else as the straight distance; the escape heads to a
+        side of the route's bearing (else the goal's)."""
         cfg = self.config
         theta_goal, dist = goal_bearing(cfg.goal_xz_m, T)
         if dist <= cfg.goal_tolerance_m or cfg.stuck_time_s <= 0:
             self._escape = None
             return None
+        if self._plan is not None and self._plan.found:
+            dist = self._plan.length_m
+        if route_bearing is not None:
+            theta_goal = route_bearing
         if self._best is None or dist < self._best[0] - cfg.stuck_progress_m:
             self._best = (dist, t_s)
         if self._escape is not None and t_s >= self._escape[1]:
@@ -880,21 +991,31 @@ class MotionPolicy:
             if self._prev_cmd is not None and t_ns is not None and self._prev_t is not None:
                 prev -= self._prev_cmd.angular_rps * max(0, int(t_ns) - self._prev_t) * 1e-9
         escape = None
+        route = None
         cfg = self.config
-        if (yaw is not None and goal_bearing_rad is None and cfg.goal_xz_m is not None and t_ns is not None
-                and cfg.stuck_time_s > 0):
-            xz, _ = obstacle_points_xz(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
-                                       config=cfg)
-            escape = self._escape_bearing(xz, T, yaw, int(t_ns) * 1e-9)
+        xz, tag = obstacle_points_xz(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
+                                     config=cfg)
+        if yaw is not None and goal_bearing_rad is None and cfg.goal_xz_m is not None:
+            t_s = None if t_ns is None else int(t_ns) * 1e-9
+            route = self._route(xz, tag, T, t_s)
+            if t_s is not None and cfg.stuck_time_s > 0:
+                escape = self._escape_bearing(xz, T, yaw, t_s, None if route is None else route[0])
         if escape is None:
-            cmd = decide(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz, config=cfg,
-                         goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig, previous_heading_rad=prev,
-                         t_ns=t_ns)
+            cmd = _decide_xz(xz, tag, cfg, goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig,
+                             previous_heading_rad=prev, t_ns=t_ns, route=route)
         else:
-            cmd = decide(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
-                         config=cfg.replace(goal_xz_m=None), goal_bearing_rad=escape[0], T_world_rig=T_world_rig,
-                         previous_heading_rad=prev, t_ns=t_ns)
+            cmd = _decide_xz(xz, tag, cfg.replace(goal_xz_m=None), goal_bearing_rad=escape[0],
+                             T_world_rig=T_world_rig, previous_heading_rad=prev, t_ns=t_ns)
             cmd = replace(cmd, reason=replace(cmd.reason, text=escape[1] + cmd.reason.text))
+        last = self._prev_cmd
+        if (last is not None and last.linear_mps == 0.0 and cmd.linear_mps == 0.0 and abs(last.angular_rps) > 0
+                and cmd.angular_rps * last.angular_rps < 0 and abs(cmd.heading_rad) > math.pi / 2):
+            # turning in place and told to turn back towards a heading behind: keep turning the way it
+            # was (the sweep shows what lies there too), rather than dither from side to side
+            cmd = replace(cmd, angular_rps=-cmd.angular_rps,
+                          action="turn_left" if cmd.angular_rps < 0 else "turn_right",
+                          reason=replace(cmd.reason, text=cmd.reason.text + " (keeps turning "
+                                         + ("left" if last.angular_rps > 0 else "right") + ": the heading is behind)"))
         self._prev_rig = cmd.heading_rad
         self._prev_world = None if yaw is None else yaw + cmd.heading_rad
         self._prev_cmd = cmd

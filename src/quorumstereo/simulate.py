@@ -702,6 +702,11 @@ class RoomResult:
     whole loop (rendering included), ``perception_fps`` only the perception and policy
     (images in, command out; mean rate over the frames after the first, which may load or
     compile the kernels).
+
+    ``reached`` is judged on the robot's TRUE pose (its centre within the goal radius);
+    ``believed_reached`` says the policy stopped at the goal by its odometry while the true
+    pose was not there (a failure: ``reached`` is then false). ``plan_ms_max`` is the longest
+    route search (after the first frame).
     """
 
     index: int
@@ -728,6 +733,8 @@ class RoomResult:
     pose_drift_m: float = 0.0
     collision_steps: tuple = ()
     collision_with: tuple = ()
+    believed_reached: bool = False
+    plan_ms_max: float = 0.0
 
     def to_dict(self) -> dict:
         from .result import _clean
@@ -858,6 +865,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     reasons: dict[str, int] = {}
     n_points = []
     reached = False
+    believed = 0  # consecutive steps the policy has stopped at the goal by its odometry
+    plan_ms = []
     writer = _Animation(video, room, rig, pcfg, size_px=video_size_px) if video else None
     t_start = time.perf_counter()
     step = 0
@@ -896,9 +905,15 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
             mapped = _with_shadow(pts_b, shadow_m)
             world = mapped @ T_bel[:3, :3].T + T_bel[:3, 3]
             memory.add(world[:, [0, 2]], step * dt_s, T_world_rig=T_bel, view=view)
+            plan_before = policy.plan
             cmd = policy.command(res.obstacles, points=pts_b, point_obstacle=ids_b, map_xz=memory.in_rig(T_bel),
                                  T_world_rig=T_bel, t_ns=t_ns)
             t2 = time.perf_counter()
+            if policy.plan is not None and policy.plan is not plan_before and step > 0:
+                plan_ms.append(policy.plan.ms)
+            # the policy believes it is at the goal (odometry), the true pose is not (checked above):
+            # it would wait there for ever; a second of that ends the room, NOT reached
+            believed = believed + 1 if cmd.reason.kind == "goal_reached" else 0
             t_render.append(t1 - t0)
             t_perc.append(t2 - t1)
             n_points.append(int(pts_b.shape[0]))
@@ -909,7 +924,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                 min_clear, min_to = clear_now, clear_to
             if writer is not None:
                 writer.frame(step, x, z, yaw, bx, bz, byaw, scene, shapes, res, memory, cmd, path, collisions,
-                             clear_now)
+                             clear_now, plan=policy.plan)
             if on_step is not None:
                 on_step(step, cmd, res)
             # move the robot: unicycle, executed speeds with noise; odometry integrates the command
@@ -951,6 +966,9 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                 length += math.hypot(nx - x, nz - z)
                 x, z, yaw = nx, nz, ny
                 path.append((x, z))
+            if believed >= int(round(1.0 / dt_s)):
+                step += 1
+                break
         else:
             step = max_steps
         if not reached and math.hypot(x - room.goal_xz[0], z - room.goal_xz[1]) <= goal_radius_m:
@@ -973,7 +991,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         render_ms_median=float(1e3 * np.median(t_render)) if t_render else 0.0, actions=actions, reasons=reasons,
         mean_points=float(np.mean(n_points)) if n_points else 0.0,
         pose_drift_m=float(math.hypot(x - bx, z - bz)), collision_steps=tuple(coll_steps),
-        collision_with=tuple(coll_with))
+        collision_with=tuple(coll_with), believed_reached=bool(believed > 0 and not reached),
+        plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0)
 
 
 # ============================================================================ animation
@@ -1027,7 +1046,7 @@ class _Animation:
                 cv2.polylines(img, [pts], True, color, thickness, cv2.LINE_AA)
 
     def frame(self, step, x, z, yaw, bx, bz, byaw, scene, shapes, res: LocateResult, memory: ObstacleMemory,
-              cmd: Command, path, collisions, clear_now):
+              cmd: Command, path, collisions, clear_now, plan=None):
         img = np.full((self.h, self.w, 3), 255, np.uint8)
         x_lo, x_hi, z_lo, z_hi = self.room.bounds
         for gx in range(int(math.ceil(x_lo)), int(math.floor(x_hi)) + 1):
@@ -1063,6 +1082,9 @@ class _Animation:
                           cv2.LINE_AA)
         if len(path) > 1:
             cv2.polylines(img, [np.array([self.px(*p) for p in path], np.int32)], False, (200, 120, 0), 2,
+                          cv2.LINE_AA)
+        if plan is not None and plan.found and plan.path_xz.shape[0] > 1:  # the planned route (believed frame)
+            cv2.polylines(img, [np.array([self.px(*p) for p in plan.path_xz], np.int32)], False, (0, 200, 230), 1,
                           cv2.LINE_AA)
         g = self.room.goal_xz
         cv2.circle(img, self.px(*g), int(0.3 * self.scale), (0, 170, 0), 2, cv2.LINE_AA)
@@ -1228,6 +1250,8 @@ def summarize(results: Sequence[dict], *, fps_target: float = 15.0) -> dict:
         "perception_ms_p95_max": float(p95.max()),
         "loop_fps_median": float(np.median(loop)),
         "mean_points": float(np.mean([r["mean_points"] for r in results])),
+        "believed_reached_not_reached": int(sum(bool(r.get("believed_reached", False)) for r in results)),
+        "plan_ms_max": float(max(r.get("plan_ms_max", 0.0) for r in results)),
         "targets": {"no_collision": coll_rooms == 0, "reached_90pct": reached >= 0.9 * n,
                     "perception_real_time_15fps": bool(np.median(pf) >= fps_target),
                     "whole_loop_real_time_15fps": bool(np.median(loop) >= fps_target)},
