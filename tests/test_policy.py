@@ -184,7 +184,7 @@ def test_route_through_a_gap_off_to_the_side():
     # the goal straight ahead beyond it; the robot at the world origin facing +z (rig = world)
     wall = np.vstack([_line((-4.0, 1.5), (1.0, 1.5)), _line((1.7, 1.5), (4.0, 1.5))])
     T = np.eye(4)
-    cfg = PolicyConfig(goal_xz_m=(0.0, 4.0))
+    cfg = PolicyConfig(goal_xz_m=(0.0, 4.0), plan_when_stuck_s=0.0)  # the route from the start
     cmd = MotionPolicy(cfg).command(map_xz=wall, T_world_rig=T, t_ns=0)
     assert cmd.reason.goal_bearing_rad < -math.radians(20)  # steers by the route: to the right, to the gap
     assert cmd.heading_rad < -math.radians(20) and cmd.angular_rps < 0
@@ -199,14 +199,14 @@ def test_route_through_a_gap_off_to_the_side():
 def test_route_out_of_a_u_trap_and_no_route():
     # the robot inside a U open behind it, the goal beyond the U's bottom
     u = np.vstack([_line((-0.8, 1.2), (0.8, 1.2)), _line((-0.8, -0.6), (-0.8, 1.2)), _line((0.8, -0.6), (0.8, 1.2))])
-    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0)))
+    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0), plan_when_stuck_s=0.0))
     cmd = pol.command(map_xz=u, T_world_rig=np.eye(4), t_ns=0)
     assert abs(cmd.reason.goal_bearing_rad) > math.radians(100)  # back out first
     assert pol.plan.found and pol.plan.path_xz[:, 1].min() < -0.6
     assert cmd.linear_mps <= 0.05  # turns (nearly) in place rather than drive into the bottom
     # boxed in all round: no route, and the command says so (steering by the goal's bearing)
     box4 = np.vstack([u, _line((-0.8, -0.6), (0.8, -0.6))])
-    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0)))
+    pol = MotionPolicy(PolicyConfig(goal_xz_m=(0.0, 4.0), plan_when_stuck_s=0.0))
     cmd = pol.command(map_xz=box4, T_world_rig=np.eye(4), t_ns=0)
     assert not pol.plan.found and cmd.reason.route.startswith("no path")
     assert abs(cmd.reason.goal_bearing_rad) < 1e-9 and "no path" in cmd.reason.text
@@ -235,3 +235,28 @@ def test_footprint_keeps_clear_of_what_has_left_the_view():
     d = np.hypot(c[:, None, 0] - side[None, :, 0], c[:, None, 1] - side[None, :, 1]).min()
     assert d >= 0.5 * cfg.robot_width_m
     assert cmd.reason.source == "map"
+
+
+def test_route_only_once_the_straight_way_makes_no_progress():
+    # by default the straight bearing first (the reactive layer threads gaps the route's
+    # clearance refuses); the route once the robot has not come nearer for plan_when_stuck_s
+    u = np.vstack([_line((-0.8, 1.2), (0.8, 1.2)), _line((-0.8, -0.6), (-0.8, 1.2)), _line((0.8, -0.6), (0.8, 1.2))])
+    cfg = PolicyConfig(goal_xz_m=(0.0, 4.0))
+    assert cfg.plan_when_stuck_s > 0
+    pol = MotionPolicy(cfg)
+    first = pol.command(map_xz=u, T_world_rig=np.eye(4), t_ns=0)
+    assert first.reason.route is None and pol.plan is None and abs(first.reason.goal_bearing_rad) < 1e-9
+    t_stuck = int((cfg.plan_when_stuck_s + 0.5) * 1e9)
+    still = pol.command(map_xz=u, T_world_rig=np.eye(4), t_ns=t_stuck // 2)
+    assert still.reason.route is None
+    later = pol.command(map_xz=u, T_world_rig=np.eye(4), t_ns=t_stuck)
+    assert pol.plan is not None and pol.plan.found and abs(later.reason.goal_bearing_rad) > math.radians(100)
+    # progress resets the watch: a robot that keeps coming nearer never needs the route
+    pol = MotionPolicy(cfg)
+    for k in range(12):
+        T = np.eye(4)
+        T[2, 3] = -3.0 + 0.1 * k  # 0.1 m nearer every second, the way open
+        cmd = pol.command(map_xz=np.zeros((0, 2)), T_world_rig=T, t_ns=k * 10**9)
+        assert cmd.reason.route is None
+    with pytest.raises(ValueError, match="plan_when_stuck_s"):
+        PolicyConfig(plan_when_stuck_s=-1.0)

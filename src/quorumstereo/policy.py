@@ -189,6 +189,13 @@ class PolicyConfig:
         by the bearing of a point of that path instead of the goal's straight bearing (0: never,
         straight bearing only). Without a path (the known points close the way), the straight
         bearing, and the command says so.
+    plan_when_stuck_s : float
+        The route is followed only once the robot has made no progress towards the goal (by
+        ``stuck_progress_m``) for this long, and from then on until the goal; before, the
+        straight bearing, whose reactive layer threads narrower gaps than the route's
+        clearance admits (0: the route from the start). Rendered rooms, dev seed 100: with the
+        route from the start an easy room whose straight way passes a 0.5 m gap turned into a
+        detour and a dead end; the route is for what the reactive layer cannot get out of.
     plan_clearance_m : float
         The path keeps the robot's centre at least this far from every known point. Keep it
         at least ``robot_width_m / 2 + narrow_margin_m``, the narrowest corridor the reactive
@@ -235,6 +242,7 @@ class PolicyConfig:
     stuck_progress_m: float = 0.3
     escape_time_s: float = 5.0
     plan_every_s: float = 0.2
+    plan_when_stuck_s: float = 4.0
     plan_clearance_m: float = 0.25
     plan_comfort_m: float = 0.45
     plan_lookahead_m: float = 1.2
@@ -246,7 +254,7 @@ class PolicyConfig:
             positive = f.name not in ("goal_bearing_rad", "floor_tolerance_m", "safety_margin_m", "shortfall_weight",
                                       "hysteresis_deg", "back_off_distance_m", "side_zone_m", "narrow_margin_m",
                                       "arc_horizon_s", "arc_margin_m", "stuck_time_s", "overhead_margin_m",
-                                      "plan_every_s")
+                                      "plan_every_s", "plan_when_stuck_s")
             lo = None if f.name == "goal_bearing_rad" else 0.0
             object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), lo=lo, positive=positive))
         if self.goal_xz_m is not None:
@@ -896,6 +904,8 @@ class MotionPolicy:
         self._last_side = 0
         self._plan = None  # the last route (quorumstereo.planner.Plan), and when it was planned
         self._plan_t = None
+        self._route_on = False  # following a route (after no progress by the straight bearing)
+        self._progress = None  # (least straight distance to the goal so far, time it was reached)
 
     @property
     def plan(self):
@@ -904,10 +914,20 @@ class MotionPolicy:
 
     def _route(self, xz: np.ndarray, tag: np.ndarray, T: np.ndarray, t_s: float | None):
         """``(bearing in the rig frame, note, distance)`` of the next point of a path to the goal, or
-        ``None`` (no planning)."""
+        ``None`` (no planning, or not yet: see ``plan_when_stuck_s``)."""
         cfg = self.config
         if cfg.plan_every_s <= 0 or cfg.goal_xz_m is None:
             return None
+        if not self._route_on:
+            if cfg.plan_when_stuck_s <= 0 or t_s is None:
+                self._route_on = cfg.plan_when_stuck_s <= 0
+            else:
+                _, dist = goal_bearing(cfg.goal_xz_m, T)
+                if self._progress is None or dist < self._progress[0] - cfg.stuck_progress_m or t_s < self._progress[1]:
+                    self._progress = (dist, t_s)
+                self._route_on = t_s - self._progress[1] > cfg.plan_when_stuck_s
+            if not self._route_on:
+                return None
         pos = T[[0, 2], 3]
         if (self._plan is None or t_s is None or self._plan_t is None or t_s - self._plan_t >= cfg.plan_every_s - 1e-9
                 or t_s < self._plan_t):
