@@ -284,10 +284,11 @@ def test_near_surfaces_are_tested_one_level_coarser(rig):
     rig, whatever the baseline; ``None`` turns it off."""
     from quorumstereo.locator import _engine_params, search_volume
 
-    cfg = LocatorConfig()
+    cfg = LocatorConfig(near_check_px_per_m=1150.0)
     p = _engine_params(rig, cfg, search_volume(rig, cfg))
     z_near = rig.focal_baseline / (p.near_d + rig.doffs)
     assert z_near == pytest.approx(rig.fx / 1150.0)
     assert 0.59 < z_near < 0.61
-    off = LocatorConfig(near_check_px_per_m=None)
+    off = LocatorConfig()  # the default: off
+    assert off.near_check_px_per_m is None
     assert np.isinf(_engine_params(rig, off, search_volume(rig, off)).near_d)

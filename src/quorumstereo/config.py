@@ -146,9 +146,11 @@ class LocatorConfig:
         Where a surface is magnified beyond this many pixels per metre (``fx / z``; on the
         paper's rig, nearer than 0.6 m) its texture lives on a coarser level than the
         full-resolution one, and the tests run one level coarser than ``check_level``
-        (capped by ``levels``). ``None`` turns it off. On 60 rendered dev scenes (seed 99)
-        it found one more of the 19 boxes nearer than 0.8 m and doubled the points on five
-        of them, with the same acc5 and phantoms; 1.0 m (690 px/m) cost acc5 and phantoms.
+        (capped by ``levels``). ``None`` (the default) turns it off. On 60 rendered dev
+        scenes (seed 99) 1150 (0.6 m on the paper's rig) found one more of the 19 boxes
+        nearer than 0.8 m and doubled the points on five of them, with the same acc5 and
+        phantoms; but on the 60 how-good scenes (seed 1) it found none more and cost acc5
+        0.984 -> 0.982, bad2 0.017 -> 0.021 and 3 phantoms, one on the floor: off.
     vertical_offset_px : int or "auto"
         Residual vertical offset of the right image (``v_right = v_left + dv``) that the
         fitness tolerates: a rig knocked after calibration. ``"auto"`` measures it on the
@@ -199,7 +201,7 @@ class LocatorConfig:
     lr_tolerance_px: float = 1.0
     consistency_px: int | None = 6
     check_level: int = 1
-    near_check_px_per_m: float | None = 1150.0
+    near_check_px_per_m: float | None = None
     receptor_tolerance_px: float = 0.5
     track_tolerance_px: float = 0.5
     vertical_offset_px: int | str = 0
