@@ -150,7 +150,6 @@ def test_size_checks_and_resizing(rig, box12):
     (dict(bogus=1), "unknown LocatorConfig fields: bogus"),
     (dict(floor_skip_similarity=2.0), "floor_skip_similarity must be None or in"),
     (dict(barren_repulsion=-1.0), "barren_repulsion must be a non-negative number"),
-    (dict(near_check_px_per_m=0.0), "near_check_px_per_m must be a positive number"),
 ])
 def test_impossible_parameters(rig, box12, kwargs, match):
     with pytest.raises(ValueError, match=match):
@@ -278,17 +277,3 @@ def test_edge_direction_of_a_straight_edge():
     _edge_direction(np.full((40, 40), 7, np.uint8), 20, 20, out)
     assert out[2] == 0.0
 
-
-def test_near_surfaces_are_tested_one_level_coarser(rig):
-    """The threshold is pixels per metre of surface (fx / z): 1150 is 0.6 m on the paper's
-    rig, whatever the baseline; ``None`` turns it off."""
-    from quorumstereo.locator import _engine_params, search_volume
-
-    cfg = LocatorConfig(near_check_px_per_m=1150.0)
-    p = _engine_params(rig, cfg, search_volume(rig, cfg))
-    z_near = rig.focal_baseline / (p.near_d + rig.doffs)
-    assert z_near == pytest.approx(rig.fx / 1150.0)
-    assert 0.59 < z_near < 0.61
-    off = LocatorConfig()  # the default: off
-    assert off.near_check_px_per_m is None
-    assert np.isinf(_engine_params(rig, off, search_volume(rig, off)).near_d)

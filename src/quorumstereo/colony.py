@@ -77,7 +77,7 @@ EngineParams = namedtuple("EngineParams", [
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
-    "p_entry", "entry_strip", "receptor_half_u", "near_d",
+    "p_entry", "entry_strip", "receptor_half_u",
 ])
 
 # Indices into the stats vector.
@@ -289,8 +289,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
       passes; a bacterium astride a depth edge, whose window mixes two surfaces, fails;
     * confidence: similarity times the Sobel weights of both projections (equation 4).
 
-    The left-right and receptor tests run on pyramid level ``p.check_level``, one level
-    coarser for a surface nearer than ``p.near_d`` (disparity, pixels).
+    The left-right and receptor tests run on pyramid level ``p.check_level``.
     """
     u = int(round(u0))
     v = int(round(v0))
@@ -301,9 +300,6 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     if s1 < p.min_similarity or gl < p.texture_min:
         return False, conf
     lev = p.check_level
-    if d0 > p.near_d and lev < p.levels:
-        # a near surface is magnified: its texture lives on a coarser level
-        lev += 1
     sc = 1 << lev
     r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
     uk = int(round(_to_level(u0, sc)))

@@ -142,15 +142,6 @@ class LocatorConfig:
     check_level : int
         Pyramid level of the left-right and receptor tests (capped by ``levels``; the scan
         engine, which has no pyramid, tests at full resolution).
-    near_check_px_per_m : float or None
-        Where a surface is magnified beyond this many pixels per metre (``fx / z``; on the
-        paper's rig, nearer than 0.6 m) its texture lives on a coarser level than the
-        full-resolution one, and the tests run one level coarser than ``check_level``
-        (capped by ``levels``). ``None`` (the default) turns it off. On 60 rendered dev
-        scenes (seed 99) 1150 (0.6 m on the paper's rig) found one more of the 19 boxes
-        nearer than 0.8 m and doubled the points on five of them, with the same acc5 and
-        phantoms; but on the 60 how-good scenes (seed 1) it found none more and cost acc5
-        0.984 -> 0.982, bad2 0.017 -> 0.021 and 3 phantoms, one on the floor: off.
     vertical_offset_px : int or "auto"
         Residual vertical offset of the right image (``v_right = v_left + dv``) that the
         fitness tolerates: a rig knocked after calibration. ``"auto"`` measures it on the
@@ -201,7 +192,6 @@ class LocatorConfig:
     lr_tolerance_px: float = 1.0
     consistency_px: int | None = 6
     check_level: int = 1
-    near_check_px_per_m: float | None = None
     receptor_tolerance_px: float = 0.5
     track_tolerance_px: float = 0.5
     vertical_offset_px: int | str = 0
@@ -237,8 +227,6 @@ class LocatorConfig:
             _int_in("vertical_offset_px", self.vertical_offset_px, -64, 64)
         _int_in("max_vertical_offset_px", self.max_vertical_offset_px, 0, 64)
         _int_in("min_obstacle_points", self.min_obstacle_points, 1, 100_000)
-        if self.near_check_px_per_m is not None:
-            _positive("near_check_px_per_m", self.near_check_px_per_m)
         for name in ("volume_width_m", "volume_height_m", "quorum_radius_m", "link_radius_m", "texture_scale"):
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",

@@ -102,9 +102,7 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
         repel=float(config.barren_repulsion), flat_std=float(config.flat_receptor_std),
         edge_recruit=bool(config.edge_recruitment), p_entry=0.0, entry_strip=float(config.entry_strip_px),
-        receptor_half_u=3,
-        near_d=(float(rig.baseline_m * config.near_check_px_per_m - rig.doffs)
-                if config.near_check_px_per_m is not None else math.inf))
+        receptor_half_u=3)
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,

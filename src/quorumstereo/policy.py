@@ -38,8 +38,9 @@ straight corridor within ``stop_distance_m``: the policy never drives forward in
 knows of. :class:`MotionPolicy`, given poses and times, also notices when the robot makes no
 progress to its goal for ``stuck_time_s`` and escapes to a side for a while.
 
-With a pose and a goal point, :class:`MotionPolicy` does not steer by the goal's straight
-bearing but by a route: every ``plan_every_s`` it searches a path to the goal on a grid of all
+With a pose and a goal point, :class:`MotionPolicy` steers by the goal's straight bearing until
+it has made no progress for ``plan_when_stuck_s``, and from then on by a route: every
+``plan_every_s`` it searches a path to the goal on a grid of all
 the points it knows (this frame's and the map's, in the world frame; unknown space is free) with
 :class:`quorumstereo.planner.GridPlanner`, and steers at the path's next point (up to
 ``plan_lookahead_m`` ahead). The heading search above then runs about that bearing, so what is
