@@ -255,9 +255,17 @@ def test_plain_box_is_found_along_its_crease(rig):
     assert on_box.sum() >= 10 and np.all(rel[on_box] <= 0.05)
     near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
     assert near and abs(near[0].nearest_distance - 1.2) / 1.2 <= 0.1
-    # by default every receptor must match on its own: the crease's points are rejected
-    strict = qs.locate(pair.left, pair.right, rig, seed=0)
+    # in robot mode (the rig knows its mount height) that is the default
+    default = qs.locate(pair.left, pair.right, rig, seed=0)
+    np.testing.assert_array_equal(default.points, res.points)
+    # with flat_receptor_std=0 every receptor must match on its own: the crease's points are
+    # rejected; so they are by default without a mount height
+    strict = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=0.0)
     assert np.sum(_depth_errors(strict, pair)[1] == 3) < 3
+    free = dataclasses.replace(rig, mount_height_m=None)
+    np.testing.assert_array_equal(qs.locate(pair.left, pair.right, free, seed=0, depth_range=(0.3, 3.0)).points,
+                                  qs.locate(pair.left, pair.right, free, seed=0, depth_range=(0.3, 3.0),
+                                            flat_receptor_std=0.0).points)
     # without recruitment along the crease, fewer points gather there
     lone = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, edge_recruitment=False)
     assert np.sum(_depth_errors(lone, pair)[1] == 3) < on_box.sum()
@@ -277,3 +285,76 @@ def test_edge_direction_of_a_straight_edge():
     _edge_direction(np.full((40, 40), 7, np.uint8), 20, 20, out)
     assert out[2] == 0.0
 
+
+
+def _flat_sides_case(left_bg, box_shade_left, box_shade_right, d_bg, d_fg, edge_u=160, W=320, H=240):
+    """Rows of a left/right pair: a background (``left_bg``: (H, W) float array or None for
+    flat) at disparity ``d_bg`` and, from column ``edge_u`` on, a plain box at ``d_fg`` whose
+    face changes shade at ``edge_u + 40`` (a crease)."""
+    us = np.arange(W, dtype=np.float64)
+    bg = np.full((H, W + 200), 120.0) if left_bg is None else left_bg
+    left = np.empty((H, W))
+    right = np.empty((H, W))
+    for img, shift in ((left, 0.0), (right, 1.0)):
+        # the background's texture is anchored on the surface: the right image sees it d_bg to the left
+        src = np.round(us + shift * d_bg).astype(int) + 100
+        img[:] = bg[:, src]
+        box_u = us + shift * d_fg  # where each right-image column lies in the left image on the box
+        on = box_u >= edge_u
+        img[:, on] = np.where(box_u[on] < edge_u + 40, box_shade_left, box_shade_right)
+    return left.clip(0, 255).astype(np.uint8), right.clip(0, 255).astype(np.uint8)
+
+
+def test_flat_sides_agree_rejects_a_silhouette_before_a_weak_wall():
+    from quorumstereo.colony import _flat_sides_agree
+    from quorumstereo.preprocess import build_pyramid
+
+    rig = qs.StereoRig.seed().scaled(320, 240)
+    loc = qs.Locator(rig, LocatorConfig(depth_range=(0.4, 3.0)))
+    p, _, buf = loc._prepare(rig)
+    assert p.flat_std == 3.0  # robot mode: flat receptor pairs are skipped
+    rng = np.random.default_rng(0)
+    import cv2
+
+    # a weakly textured wall: flat at full resolution (std < 3), textured two levels up
+    wall = cv2.GaussianBlur(rng.normal(120.0, 40.0, (240, 520)), (0, 0), 6.0)
+    wall = 120.0 + (wall - wall.mean()) * (6.0 / wall.std())
+    d_fg, d_bg = 60.0, 30.0
+
+    def agree(left, right, u, d):
+        pl = tuple(build_pyramid(left, p.levels))
+        pr = tuple(build_pyramid(right, p.levels))
+        return _flat_sides_agree(pl, pr, p.check_level + 1, float(u), 120.0, d, p, buf.scratch, buf.acc, buf.stats)
+
+    left, right = _flat_sides_case(wall, 150.0, 90.0, d_bg, d_fg)
+    for u in (158.0, 159.0, 161.0, 162.0):  # astride the silhouette, either side of it
+        assert not agree(left, right, u, d_fg)
+    assert agree(left, right, 200.0, d_fg)  # the crease between two plain faces
+    # behind a flat wall the silhouette cannot be told from a crease: it passes
+    flat_l, flat_r = _flat_sides_case(None, 150.0, 90.0, d_bg, d_fg)
+    assert agree(flat_l, flat_r, 159.0, d_fg)
+    # the wall's side agrees when the box stands at the wall's own depth
+    same_l, same_r = _flat_sides_case(wall, 150.0, 90.0, d_fg, d_fg)
+    assert agree(same_l, same_r, 159.0, d_fg)
+
+
+def test_left_right_check_rejects_a_repeat_whose_match_is_out_of_view(tmp_path):
+    # rendered dev scene day_003 of seed 99: a striped box 0.62 m away fills the left of the view;
+    # for its left columns the true match lies left of the right image, so the left pixel's ray
+    # sees one stripe edge (a wrong one, 1.9 m) where the right pixel's ray sees several: the
+    # left-right test's uniqueness along the right ray rejects them (10 wrong points without it)
+    from quorumstereo.datasets import load_scene
+    from quorumstereo.experiments import render_scene_set
+
+    render_scene_set(tmp_path, n_day=4, n_night=0, seed=99, workers=1, progress=False)
+    scene = load_scene(tmp_path / "day_003")
+    truth = scene.extras["scene"]
+    assert [o["kind"] for o in truth["obstacles"]] == ["box"] and truth["obstacles"][0]["n_pixels"] > 200_000
+    rig = scene.rig.with_mount_height(truth["mount_height_m"])
+    depth = qs.pfm.read_pfm(tmp_path / "day_003" / "depth0GT.pfm")
+    for seed in range(3):
+        res = qs.locate(scene.left, scene.right, rig, depth_range=(0.3, 3.0), seed=seed)
+        ui = np.round(res.uv[:, 0]).astype(int)
+        vi = np.round(res.uv[:, 1]).astype(int)
+        rel = np.abs(res.points[:, 2] - depth[vi, ui]) / depth[vi, ui]
+        assert np.sum(rel > 0.05) == 0, f"seed {seed}"

@@ -233,8 +233,8 @@ def _peak_sub(Lp, Rp, lev, u, v, dv, dc, half, r, floor_s, p, scratch, acc, stat
 @njit(cache=True, nogil=True, inline="always")
 def _right_ray_best(Lp, Rp, lev, u_right, v, d_lo, r, p, scratch, acc, stats):
     """The best match of right pixel ``(u_right, v)`` (full resolution) along its ray at level
-    ``lev``, over disparities ``d_lo .. p.d_max``: ``(disparity in level-``lev`` pixels, score)``,
-    the score :data:`LOWEST` when no window fits."""
+    ``lev``, over disparities ``d_lo .. p.d_max``: ``(disparity in level-``lev`` pixels, score,
+    best score further than one pixel from it)``, the scores :data:`LOWEST` when no window fits."""
     s = 1 << lev
     dvt = int(round(p.dv / s))
     lo = int(math.floor(d_lo / s))
@@ -243,9 +243,9 @@ def _right_ray_best(Lp, Rp, lev, u_right, v, d_lo, r, p, scratch, acc, stats):
                     -dvt, -hi, -lo, r, p.mode, scratch, acc)
     stats[ST_EVALS] += n
     if n <= 0:
-        return 0.0, LOWEST
+        return 0.0, LOWEST, LOWEST
     best, s1, s2 = _best_two_peaks(scratch, n, 1)
-    return float(hi - best), s1
+    return float(hi - best), s1, s2
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -334,13 +334,15 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
     if p.levels > 0:
         # left-right over the whole range on the coarsest level: the right pixel's own best
         # match must come back (an occluded left pixel, or one whose match lies outside the
-        # right image, borrows a right pixel that belongs to another, nearer surface)
+        # right image, borrows a right pixel that belongs to another, nearer surface), and be
+        # unique along its ray (a repeated edge whose true match lies outside the right image
+        # finds one repeat from the left pixel and several from the right one)
         lt = p.levels
         if p.p_entry > 0.0:
             while lt > 1 and not _fits(u0, u0 - d0, lt, p.r_coarse, W):
                 lt -= 1
-        dt, t1 = _right_ray_best(Lp, Rp, lt, u0 - d0, v0, p.d_guard, p.r_coarse, p, scratch, acc, stats)
-        if t1 <= LOWEST or abs(dt - d0 / (1 << lt)) > 1.5:
+        dt, t1, t2 = _right_ray_best(Lp, Rp, lt, u0 - d0, v0, p.d_guard, p.r_coarse, p, scratch, acc, stats)
+        if t1 <= LOWEST or abs(dt - d0 / (1 << lt)) > 1.5 or (lt == p.levels and not _unique(t1, t2, p.uniqueness)):
             return False, conf
     db, sb = _peak_near(Lp, Rp, lev, True, urk, vk + dvk, -dvk, -dc, 2, r, p, scratch, acc, stats)
     if sb <= LOWEST or abs(-db - dk) > max(tol, 0.75):
@@ -361,6 +363,10 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
             dvv = off if pair == 1 else 0
             if p.flat_std > 0.0 and (_window_var(Lp[lev], uk + du, vk + dvv, r) < flat_var
                                      and _window_var(Lp[lev], uk - du, vk - dvv, r) < flat_var):
+                # flat here; a side textured one level coarser (a weakly textured wall behind
+                # the silhouette of a plain box) must lie at the centre's depth
+                if pair == 0 and not _flat_sides_agree(Lp, Rp, lev + 1, u0, v0, d0, p, scratch, acc, stats):
+                    return False, conf
                 continue
             # the left and right receptors search further: a face seen obliquely (the side of
             # a box) changes its disparity fast along the row, more than the floor along a column
@@ -381,6 +387,39 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         if n_pairs == 0:
             return False, conf
     return True, conf
+
+
+@njit(cache=True, nogil=True)
+def _flat_sides_agree(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
+    """Whether the windows left and right of ``(u0, v0)`` on level ``lev`` agree with ``d0``.
+
+    Used where both horizontal receptors were flat one level finer: a side that is textured
+    on ``lev`` must find its own peak within 1.5 px (of ``lev``) of the centre's disparity. A
+    window astride the silhouette of a plain box before a weakly textured wall takes the box's
+    disparity up to a window beyond the edge; the wall's side, textured here, tells it. Two flat
+    sides (a crease between plain faces) pass.
+    """
+    if lev > p.levels or lev < 1:
+        return True
+    sc = 1 << lev
+    r = max(p.r_coarse, p.r_fine >> lev)
+    uk = int(round(_to_level(u0, sc)))
+    vk = int(round(_to_level(v0, sc)))
+    dvk = int(round(p.dv / sc))
+    dk = d0 / sc
+    dc = int(round(dk))
+    off = r + 1  # clear of the edge under the centre
+    flat_var = p.flat_std * p.flat_std
+    floor_s = p.min_similarity - 0.2
+    for side in range(2):
+        du = off if side == 0 else -off
+        if _window_var(Lp[lev], uk + du, vk, r) < flat_var:
+            continue
+        d1, ok = _peak_sub(Lp, Rp, lev, uk + du, vk, dvk, dc, p.receptor_half_u, r, floor_s, p,
+                           scratch, acc, stats)
+        if not ok or abs(d1 - dk) > 1.5:
+            return False
+    return True
 
 
 @njit(cache=True, nogil=True)
@@ -549,7 +588,7 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
                 continue
             lev = top if ur >= margin else _fit_level(ur, p, W)
             r = p.r_coarse if lev > 0 else p.r_fine
-            dt, s1 = _right_ray_best(Lp, Rp, lev, ur, v, p.d_min, r, p, scratch, acc, stats)
+            dt, s1, s2 = _right_ray_best(Lp, Rp, lev, ur, v, p.d_min, r, p, scratch, acc, stats)
             if s1 <= LOWEST:
                 continue
             u = ur + dt * (1 << lev)
