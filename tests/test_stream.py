@@ -45,6 +45,25 @@ def test_bacteria_carry_over_and_stay_accurate(rig, approach):
     assert res.stats["t_ns"] == 5 * 33_333_333
 
 
+def test_carried_over_bacteria_whose_surface_moved_run_the_local_tests_only(rig, approach):
+    # without a pose the box comes nearer by 5 cm a frame unannounced: the carried-over
+    # bacteria on it climb a pixel or two; with track_local_px they skip the whole-ray tests,
+    # which costs far fewer window evaluations and keeps the points as accurate
+    evals = {}
+    for tol in (0.0, 2.0):
+        loc = qs.Locator(rig, qs.LocatorConfig(track_local_px=tol))
+        evals[tol] = 0
+        for k, pair in enumerate(approach):
+            res = loc.update(pair.left, pair.right)
+            assert _acc5(res, pair) >= 0.97
+            if k:
+                evals[tol] += res.stats["window_evaluations"]
+                assert [o for o in res.obstacles if abs(o.nearest_distance - (2.0 - 0.05 * k)) < 0.05]
+    assert evals[2.0] < 0.85 * evals[0.0]
+    with pytest.raises(ValueError, match="track_local_px must be a non-negative number"):
+        qs.LocatorConfig(track_local_px=-1.0)
+
+
 def test_stream_is_reproducible(rig, approach):
     loc = qs.Locator(rig, qs.LocatorConfig(seed=4))
     runs = []

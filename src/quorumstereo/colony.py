@@ -75,7 +75,7 @@ EngineParams = namedtuple("EngineParams", [
     "use_box", "x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi",
     "iterations", "settle", "h", "T", "p_quorum", "quorum_bonus",
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
-    "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol",
+    "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
     "p_entry", "entry_strip", "receptor_half_u",
 ])
@@ -278,8 +278,12 @@ def _edge_margin(p):
 
 
 @njit(cache=True, nogil=True)
-def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
+def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     """Final tests of a point; returns ``(accepted, confidence)``.
+
+    ``local``: only the tests near ``d0`` (similarity, texture, the fine left-right test, the
+    receptors), for a bacterium carried over from a frame where its surface passed the
+    whole-ray tests too (uniqueness, coarse left-right) within a few pixels of ``d0``.
 
     * similarity at full resolution at least ``min_similarity``, texture above the gate;
     * left-right: from the right pixel, the best match near ``d0`` comes back to ``d0``;
@@ -316,7 +320,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         # fit in the image (an obstacle that has just entered); those tests go down a level
         while lu > 1 and not _fits(u0, u0 - d0, lu, p.r_coarse, W):
             lu -= 1
-    if p.unique_half > 0 and lu >= 0:
+    if p.unique_half > 0 and lu >= 0 and not local:
         # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
         # the coarsest level aliased into one clear peak shows its repeats here
         su = 1 << lu
@@ -331,7 +335,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats):
         best, t1, t2 = _best_two_peaks(scratch, n, 1)
         if t1 <= LOWEST or abs(lo + best - d0 / su) > 1.0 or not _unique(t1, t2, p.uniqueness):
             return False, conf
-    if p.levels > 0:
+    if p.levels > 0 and not local:
         # left-right over the whole range on the coarsest level: the right pixel's own best
         # match must come back (an occluded left pixel, or one whose match lies outside the
         # right image, borrows a right pixel that belongs to another, nearer surface), and be
@@ -949,7 +953,10 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             conf = max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale))
             stats[ST_TRACKED] += 1
         else:
-            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats)
+            # a carried-over bacterium that climbed a little (its surface moved) needs the
+            # local tests only: the whole ray was tested where it came from
+            local = bstate[i] == STATE_SEEDED and abs(work[i, 8]) <= p.track_local
+            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local)
         bfit[i] = conf
         if ok and acc_ok:
             bstate[i] = STATE_REPORTED

@@ -143,6 +143,12 @@ class LocatorConfig:
         In a stream, a carried-over bacterium whose climb ends within this many pixels of its
         predicted disparity, still matching, keeps its point without the left-right and
         receptor tests it passed on the frame before.
+    track_local_px : float
+        In a stream, a carried-over bacterium whose climb ends further than
+        ``track_tolerance_px`` but within this many pixels of its predicted disparity (its
+        surface moved) runs the local final tests only (similarity, texture, the fine
+        left-right test and the receptors), not the whole-ray ones (uniqueness, the coarse
+        left-right test) it passed where it came from; 0 runs them all.
     check_level : int
         Pyramid level of the left-right and receptor tests (capped by ``levels``; the scan
         engine, which has no pyramid, tests at full resolution).
@@ -198,6 +204,7 @@ class LocatorConfig:
     check_level: int = 1
     receptor_tolerance_px: float = 0.5
     track_tolerance_px: float = 0.5
+    track_local_px: float = 2.0
     vertical_offset_px: int | str = 0
     max_vertical_offset_px: int = 4
     floor_tolerance_m: float = 0.06
@@ -234,7 +241,8 @@ class LocatorConfig:
         for name in ("volume_width_m", "volume_height_m", "quorum_radius_m", "link_radius_m", "texture_scale"):
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
-                     "barren_repulsion", "receptor_tolerance_px", "track_tolerance_px"):
+                     "barren_repulsion", "receptor_tolerance_px", "track_tolerance_px",
+                     "track_local_px"):
             _non_negative(name, getattr(self, name))
         if self.flat_receptor_std is not None:
             _non_negative("flat_receptor_std", self.flat_receptor_std)
