@@ -269,3 +269,43 @@ def test_unseen_cells_in_view_fade_but_hidden_ones_stay():
         near = np.stack([rng.uniform(-0.4, 0.4, 60), rng.uniform(-0.45, 0.1, 60), np.full(60, 1.2)], 1)
         m.update(fake_result(near), np.eye(4), k * 33_333_333)
     assert m.occupied_near(0.0, 2.25, 0.15) and m.occupied_near(0.0, 1.25, 0.15)
+
+
+def _clear_rays_numpy(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m):
+    """The slow, obvious version of ``worldmap._clear_rays``: every ray sampled at once."""
+    n = top_m.shape[0]
+    cleared = np.zeros((n, n), bool)
+    d = xz - np.array([cam_x, cam_z])
+    length = np.hypot(d[:, 0], d[:, 1])
+    step = 0.5 * res
+    n_s = int(np.ceil(max(float(length.max()), step) / step))
+    f = (np.arange(1, n_s + 1) * step)[None, :] / np.maximum(length[:, None], 1e-9)
+    valid = (f * length[:, None]) <= (length[:, None] - margin)
+    sx = (cam_x + f * d[:, :1])[valid]
+    sz = (cam_z + f * d[:, 1:2])[valid]
+    sh = (h_cam + f * (height[:, None] - h_cam))[valid]
+    ix = np.floor((sx - ox) / res).astype(np.int64)
+    iz = np.floor((sz - oz) / res).astype(np.int64)
+    ok = (ix >= 0) & (ix < n) & (iz >= 0) & (iz < n)
+    ix, iz, sh = ix[ok], iz[ok], sh[ok]
+    passes = sh <= top_m[iz, ix] + np.float32(0.05)
+    cleared[iz[passes], ix[passes]] = True
+    return cleared
+
+
+def test_clear_rays_kernel_matches_the_numpy_version():
+    from quorumstereo.worldmap import _clear_rays
+
+    rng = np.random.default_rng(3)
+    n, res = 60, 0.1
+    for trial in range(5):
+        top = np.zeros((n, n), np.float32)
+        top[rng.integers(0, n, 300), rng.integers(0, n, 300)] = rng.uniform(0.0, 1.0, 300).astype(np.float32)
+        xz = np.column_stack([rng.uniform(-4.0, 4.0, 200), rng.uniform(-1.0, 7.0, 200)])
+        height = rng.uniform(-0.1, 1.5, 200)
+        args = (xz, height, 0.3, 0.2, 0.5, -3.0, -2.0, res, 0.15 * trial)
+        got = np.zeros((n, n), bool)
+        _clear_rays(*args, top, got)
+        want = _clear_rays_numpy(*args, top)
+        np.testing.assert_array_equal(got, want)
+        assert want.sum() > 50  # rays cross the map: the comparison is not vacuous

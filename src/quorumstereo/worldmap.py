@@ -54,6 +54,7 @@ from pathlib import Path
 from typing import Iterable, TextIO
 
 import numpy as np
+from numba import njit
 
 from .result import LocateResult
 
@@ -532,6 +533,38 @@ class MapConfig:
         return replace(self, **changes)
 
 
+@njit(cache=True, nogil=True)
+def _clear_rays(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cleared):
+    """Mark in ``cleared`` ``(n, n)`` the cells a viewing ray passes under the top of.
+
+    Each ray runs from the camera ``(cam_x, cam_z)`` at height ``h_cam`` above the floor to a
+    point ``xz[k]`` (world ``x``, ``z``) at ``height[k]``, sampled every half cell up to
+    ``margin`` before the point; a sample clears its cell when it passes below the cell's top
+    ``top_m`` plus 5 cm (a ray over a low obstacle does not clear it). ``(ox, oz)``: the world
+    corner of cell ``(0, 0)``, ``res`` the cell size.
+    """
+    n = cleared.shape[0]
+    step = 0.5 * res
+    longest = step
+    for k in range(xz.shape[0]):
+        longest = max(longest, math.hypot(xz[k, 0] - cam_x, xz[k, 1] - cam_z))
+    n_s = int(math.ceil(longest / step))
+    slack = np.float32(0.05)
+    for k in range(xz.shape[0]):
+        dx = xz[k, 0] - cam_x
+        dz = xz[k, 1] - cam_z
+        length = math.hypot(dx, dz)
+        den = max(length, 1e-9)
+        for s in range(1, n_s + 1):
+            f = (s * step) / den
+            if f * length > length - margin:
+                break
+            ix = int(math.floor((cam_x + f * dx - ox) / res))
+            iz = int(math.floor((cam_z + f * dz - oz) / res))
+            if 0 <= ix < n and 0 <= iz < n and h_cam + f * (height[k] - h_cam) <= np.float32(top_m[iz, ix] + slack):
+                cleared[iz, ix] = True
+
+
 class LocalObstacleMap:
     """A 2D evidence grid on the world's ground plane (``x``, ``z``) around the robot.
 
@@ -643,20 +676,9 @@ class LocalObstacleMap:
         # free space along the viewing rays
         cleared = np.zeros((self.n, self.n), bool)
         if pts.shape[0]:
-            d = xz - cam[[0, 2]]
-            length = np.hypot(d[:, 0], d[:, 1])
-            step = 0.5 * cfg.resolution_m
-            n_s = int(math.ceil(max(float(length.max()), step) / step))
-            f = (np.arange(1, n_s + 1) * step)[None, :] / np.maximum(length[:, None], 1e-9)
-            valid = (f * length[:, None]) <= (length[:, None] - cfg.clear_margin_m)
-            sx = cam[0] + f * d[:, :1]
-            sz = cam[2] + f * d[:, 1:2]
-            sh = h_cam + f * (height[:, None] - h_cam)
-            ix, iz, ok = self._cells(np.stack([sx[valid], sz[valid]], axis=1))
-            shv = sh[valid]
-            ix, iz, shv = ix[ok], iz[ok], shv[ok]
-            passes = shv <= self.top_m[iz, ix] + 0.05
-            cleared[iz[passes], ix[passes]] = True
+            _clear_rays(np.ascontiguousarray(xz), np.ascontiguousarray(height), float(cam[0]), float(cam[2]),
+                        float(h_cam), float(self.origin[0]), float(self.origin[1]), float(cfg.resolution_m),
+                        float(cfg.clear_margin_m), self.top_m, cleared)
             cleared &= ~hit
             self.evidence[cleared] *= np.float32(cfg.free_factor)
 
