@@ -789,6 +789,9 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     hh = p.h * p.h
     order = np.arange(m)
     cum = np.empty(m)
+    sweep = np.empty((4, m))
+    sweep_idx = np.empty(m, np.int64)
+    quorum_idx = np.empty(m, np.int64)
     n_before = 0
     for i in range(m):
         if work[i, 3] != 0.0:
@@ -803,27 +806,42 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             work[i, 4] = 0.0
             work[i, 5] = 0.0
         # neighbours within h/2, among settled bacteria; pairs are swept in order of depth
-        # (an insertion sort of the last order: bacteria move little between rounds)
+        # (an insertion sort of the last order: bacteria move little between rounds), over a
+        # contiguous copy of the settled ones' positions (a group on one obstacle makes the
+        # sweep quadratic: it must not chase indices through ``work``)
         _sort_by_depth(order, work, m)
+        ns = 0
         for a in range(m):
             i = order[a]
-            if work[i, 3] == 0.0:
-                continue
-            for b in range(a + 1, m):
-                j = order[b]
-                dz = work[j, 2] - work[i, 2]
-                if dz >= 0.5 * p.h:
+            if work[i, 3] != 0.0:
+                sweep[0, ns] = work[i, 0]
+                sweep[1, ns] = work[i, 1]
+                sweep[2, ns] = work[i, 2]
+                sweep[3, ns] = 0.0
+                sweep_idx[ns] = i
+                ns += 1
+        half_h = 0.5 * p.h
+        for a in range(ns):
+            xa = sweep[0, a]
+            ya = sweep[1, a]
+            za = sweep[2, a]
+            na = 0.0
+            for b in range(a + 1, ns):
+                dz = sweep[2, b] - za
+                if dz >= half_h:
                     break
-                if work[j, 3] == 0.0:
-                    continue
-                dx = work[i, 0] - work[j, 0]
-                dy = work[i, 1] - work[j, 1]
-                if dx * dx + dy * dy + dz * dz < h2:
-                    work[i, 4] += 1.0
-                    work[j, 4] += 1.0
-        n_quorum = 0
+                dx = xa - sweep[0, b]
+                dy = ya - sweep[1, b]
+                c = 1.0 if dx * dx + dy * dy + dz * dz < h2 else 0.0  # branch-free: half are
+                na += c
+                sweep[3, b] += c
+            sweep[3, a] += na
+        for a in range(ns):
+            work[sweep_idx[a], 4] = sweep[3, a]
+        n_quorum = 0  # the quorum bacteria, in index order
         for k in range(m):
             if work[k, 4] > p.T:
+                quorum_idx[n_quorum] = k
                 n_quorum += 1
         stats[ST_QUORUM] = max(stats[ST_QUORUM], n_quorum)
         # the region within h of a quorum bacterium becomes more attractive; the rise decides
@@ -836,14 +854,14 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                 if work[i, 4] > p.T:
                     work[i, 5] = 1.0
                     continue
-                for j in range(m):
-                    if work[j, 4] > p.T:
-                        dx = work[i, 0] - work[j, 0]
-                        dy = work[i, 1] - work[j, 1]
-                        dz = work[i, 2] - work[j, 2]
-                        if dx * dx + dy * dy + dz * dz < hh:
-                            work[i, 5] = 1.0
-                            break
+                for q in range(n_quorum):
+                    j = quorum_idx[q]
+                    dx = work[i, 0] - work[j, 0]
+                    dy = work[i, 1] - work[j, 1]
+                    dz = work[i, 2] - work[j, 2]
+                    if dx * dx + dy * dy + dz * dz < hh:
+                        work[i, 5] = 1.0
+                        break
         # recruitment weights: settled bacteria off the floor, the lonelier the stronger
         # (a pioneer on a small obstacle calls others to it)
         total = 0.0
@@ -867,14 +885,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             if x < p.p_quorum:
                 if n_quorum > 0:
                     # towards a large group (the paper's quorum attraction)
-                    pick = int(np.random.random() * n_quorum)
-                    c = 0
-                    for k in range(m):
-                        if work[k, 4] > p.T:
-                            if c == pick:
-                                kk = k
-                                break
-                            c += 1
+                    kk = quorum_idx[int(np.random.random() * n_quorum)]
                     if kk >= 0:
                         rad_px = p.h * p.fx / work[kk, 2]
             elif x < p.p_quorum + p.p_recruit and total > 0.0:
