@@ -64,6 +64,19 @@ def test_carried_over_bacteria_whose_surface_moved_run_the_local_tests_only(rig,
         qs.LocatorConfig(track_local_px=-1.0)
 
 
+def test_stream_frames_run_stream_iterations_rounds(rig, approach):
+    def rounds(stream_iterations):
+        loc = qs.Locator(rig, qs.LocatorConfig(seed=0, iterations=6, stop_fraction=0.0,
+                                               stream_iterations=stream_iterations))
+        return [loc.update(p.left, p.right).stats["iterations"] for p in approach]
+
+    assert rounds(1) == [1] * len(approach)
+    assert rounds(2) == [2] * len(approach)
+    assert min(rounds(None)) > 2  # iterations (6) caps the rounds; the stopping rule ends them
+    with pytest.raises(ValueError, match="stream_iterations"):
+        qs.LocatorConfig(stream_iterations=-1)
+
+
 def test_stream_is_reproducible(rig, approach):
     loc = qs.Locator(rig, qs.LocatorConfig(seed=4))
     runs = []

@@ -54,6 +54,10 @@ class LocatorConfig:
     iterations : int
         Most rounds of quorum sensing, group attraction and tumbling (the stopping rule also
         ends the run when at most ``stop_fraction`` of the bacteria are still slow).
+    stream_iterations : int or None
+        The same for a frame of a stream (:meth:`Locator.update`), where the colony carried over
+        has gathered on the frames before; ``None``: ``iterations``. 2 by default: on rendered
+        dev sequences the third round changed no tracking figure and cost 0.2-0.3 ms a frame.
     settle_fitness : float
         Fitness at which a bacterium has settled (stays where it is).
     quorum_radius_m : float
@@ -179,6 +183,7 @@ class LocatorConfig:
     texture_scale: float = 40.0
     levels: int | None = None
     iterations: int = 4
+    stream_iterations: int | None = 2
     settle_fitness: float = 0.4
     quorum_radius_m: float = 0.3
     quorum_threshold: int = 3
@@ -225,6 +230,8 @@ class LocatorConfig:
         if self.levels is not None:
             _int_in("levels", self.levels, 0, 3)
         _int_in("iterations", self.iterations, 0, 1000)
+        if self.stream_iterations is not None:
+            _int_in("stream_iterations", self.stream_iterations, 0, 1000)
         _int_in("quorum_threshold", self.quorum_threshold, 0, 100_000)
         _int_in("refine_radius_px", self.refine_radius_px, 1, 16)
         _int_in("entry_strip_px", self.entry_strip_px, 1, 4096)

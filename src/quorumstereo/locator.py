@@ -274,7 +274,9 @@ class Locator:
         params, volume, buf = self._prepare(rig)
         cfg = self.config
         if frame_seed is not None:  # a frame of a stream: some immigrants watch where obstacles enter
-            params = params._replace(seed=int(frame_seed), p_entry=float(cfg.entry_immigration))
+            params = params._replace(seed=int(frame_seed), p_entry=float(cfg.entry_immigration),
+                                     iterations=int(cfg.iterations if cfg.stream_iterations is None
+                                                    else cfg.stream_iterations))
         if cfg.engine == "bacteria":
             pl = build_pyramid(gl, params.levels)
             pr = build_pyramid(gr, params.levels)
