@@ -255,17 +255,9 @@ def test_plain_box_is_found_along_its_crease(rig):
     assert on_box.sum() >= 10 and np.all(rel[on_box] <= 0.05)
     near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
     assert near and abs(near[0].nearest_distance - 1.2) / 1.2 <= 0.1
-    # in robot mode (the rig knows its mount height) that is the default
-    default = qs.locate(pair.left, pair.right, rig, seed=0)
-    np.testing.assert_array_equal(default.points, res.points)
-    # with flat_receptor_std=0 every receptor must match on its own: the crease's points are
-    # rejected; so they are by default without a mount height
-    strict = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=0.0)
+    # by default every receptor must match on its own: the crease's points are rejected
+    strict = qs.locate(pair.left, pair.right, rig, seed=0)
     assert np.sum(_depth_errors(strict, pair)[1] == 3) < 3
-    free = dataclasses.replace(rig, mount_height_m=None)
-    np.testing.assert_array_equal(qs.locate(pair.left, pair.right, free, seed=0, depth_range=(0.3, 3.0)).points,
-                                  qs.locate(pair.left, pair.right, free, seed=0, depth_range=(0.3, 3.0),
-                                            flat_receptor_std=0.0).points)
     # without recruitment along the crease, fewer points gather there
     lone = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, edge_recruitment=False)
     assert np.sum(_depth_errors(lone, pair)[1] == 3) < on_box.sum()
@@ -310,9 +302,9 @@ def test_flat_sides_agree_rejects_a_silhouette_before_a_weak_wall():
     from quorumstereo.preprocess import build_pyramid
 
     rig = qs.StereoRig.seed().scaled(320, 240)
-    loc = qs.Locator(rig, LocatorConfig(depth_range=(0.4, 3.0)))
+    loc = qs.Locator(rig, LocatorConfig(depth_range=(0.4, 3.0), flat_receptor_std=3.0))
     p, _, buf = loc._prepare(rig)
-    assert p.flat_std == 3.0  # robot mode: flat receptor pairs are skipped
+    assert p.flat_std == 3.0
     rng = np.random.default_rng(0)
     import cv2
 

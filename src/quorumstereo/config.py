@@ -130,19 +130,20 @@ class LocatorConfig:
     receptor_tolerance_px : float
         How far (pixels of the check level) the mean of two opposite receptors' disparities
         may lie from the centre's.
-    flat_receptor_std : float or None
+    flat_receptor_std : float
         A pair of opposite receptors whose windows both have a standard deviation below this
         (grey levels, on the check level) is skipped: flat on both sides, as across a crease
         between two plain faces or a thin pole, it can say nothing about planarity. The other
         pair must then pass, and a side textured one level coarser must lie at the point's depth
-        (a weakly textured wall behind the silhouette of a plain box). 0: every receptor must
-        find its own match. ``None`` (the default): 3 in robot mode (mount height known), where a
-        missed plain obstacle is a collision, else 0. It finds plain boxes by their creases
-        (with ``edge_recruitment``; three sets of 60 rendered dev scenes, seeds 97-99: 214 of
-        291 boxes found instead of 189) but also accepts points astride a silhouette between
-        two flat regions at the nearer surface's depth, a pixel or two on the farther side
-        (acc5 0.981 instead of 0.991 there); on real scenes without a floor (Middlebury) it cost
-        more accuracy than it found (mean acc5 0.970 -> 0.969, Playtable 0.931 -> 0.927).
+        (a weakly textured wall behind the silhouette of a plain box). 0 (the default): every
+        receptor must find its own match. About 3 finds plain boxes by their creases (with
+        ``edge_recruitment``; three sets of 60 rendered dev scenes, seeds 97-99: 214 of 291
+        boxes found instead of 189, acc5 0.981 instead of 0.991, no floor phantom) but also
+        accepts points astride a silhouette between two flat regions at the nearer surface's
+        depth, a pixel or two on the farther side. On the 60 evaluation scenes of "How good is
+        it" (seed 1) that cost more than the dev scenes showed: boxes found 58 -> 67 of 98 but
+        acc5 0.984 -> 0.958, bad2 0.017 -> 0.048 and 2 -> 7 phantoms, 2 of them on the floor
+        (pixels beside a plain box's silhouette); on Middlebury, mean acc5 0.970 -> 0.969.
     track_tolerance_px : float
         In a stream, a carried-over bacterium whose climb ends within this many pixels of its
         predicted disparity, still matching, keeps its point without the left-right and
@@ -192,7 +193,7 @@ class LocatorConfig:
     avoid_floor: bool = True
     floor_skip_similarity: float | None = 0.8
     barren_repulsion: float = 2.0
-    flat_receptor_std: float | None = None
+    flat_receptor_std: float = 0.0
     edge_recruitment: bool = True
     quorum_bonus: float = 0.25
     immigration: float = 0.3
@@ -249,10 +250,8 @@ class LocatorConfig:
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
                      "barren_repulsion", "receptor_tolerance_px", "track_tolerance_px",
-                     "track_local_px"):
+                     "track_local_px", "flat_receptor_std"):
             _non_negative(name, getattr(self, name))
-        if self.flat_receptor_std is not None:
-            _non_negative("flat_receptor_std", self.flat_receptor_std)
         for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration",
                      "entry_immigration"):
             v = getattr(self, name)

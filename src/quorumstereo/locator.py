@@ -25,8 +25,6 @@ __all__ = ["locate", "Locator", "search_volume", "DEFAULT_DEPTH_RANGE_M"]
 DEFAULT_DEPTH_RANGE_M = (0.3, 3.0)
 #: With ``levels=None``, the coarsest pyramid level scans at most this many disparities.
 AUTO_LEVEL_SPAN_PX = 24.0
-#: ``flat_receptor_std`` in robot mode when the configuration leaves it ``None``.
-ROBOT_FLAT_RECEPTOR_STD = 3.0
 
 
 def search_volume(rig: StereoRig, config: LocatorConfig) -> SearchVolume:
@@ -104,8 +102,7 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         floor_skip=2.0 if config.floor_skip_similarity is None else float(config.floor_skip_similarity),
         floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
         repel=float(config.barren_repulsion),
-        flat_std=float(config.flat_receptor_std if config.flat_receptor_std is not None
-                        else (ROBOT_FLAT_RECEPTOR_STD if use_box else 0.0)),
+        flat_std=float(config.flat_receptor_std),
         edge_recruit=bool(config.edge_recruitment), p_entry=0.0, entry_strip=float(config.entry_strip_px),
         receptor_half_u=3)
 
