@@ -286,14 +286,17 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     whole-ray tests too (uniqueness, coarse left-right) within a few pixels of ``d0``.
 
     * similarity at full resolution at least ``min_similarity``, texture above the gate;
-    * left-right: from the right pixel, the best match near ``d0`` comes back to ``d0``;
+    * uniqueness along the whole ray again, on a finer level than the coarse sensing;
+    * left-right over the whole range on the coarsest level: the right pixel's best match
+      comes back to ``d0`` and is unique along its ray;
+    * left-right near ``d0``: from the right pixel, the best match near ``d0`` comes back;
     * receptors: windows ``consistency_px`` to the left, right, above and below find their
       own sub-pixel peaks, and each opposite pair averages to the centre's disparity within
       ``receptor_tol`` (pixels of the check level): a locally planar surface, slanted or not,
       passes; a bacterium astride a depth edge, whose window mixes two surfaces, fails;
     * confidence: similarity times the Sobel weights of both projections (equation 4).
 
-    The left-right and receptor tests run on pyramid level ``p.check_level``.
+    The fine left-right and receptor tests run on pyramid level ``p.check_level``.
     """
     u = int(round(u0))
     v = int(round(v0))
