@@ -595,7 +595,7 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
                 continue
             lev = top if ur >= margin else _fit_level(ur, p, W)
             r = p.r_coarse if lev > 0 else p.r_fine
-            dt, s1, s2 = _right_ray_best(Lp, Rp, lev, ur, v, p.d_min, r, p, scratch, acc, stats)
+            dt, s1, _ = _right_ray_best(Lp, Rp, lev, ur, v, p.d_min, r, p, scratch, acc, stats)
             if s1 <= LOWEST:
                 continue
             u = ur + dt * (1 << lev)
@@ -889,8 +889,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                 if n_quorum > 0:
                     # towards a large group (the paper's quorum attraction)
                     kk = quorum_idx[int(np.random.random() * n_quorum)]
-                    if kk >= 0:
-                        rad_px = p.h * p.fx / work[kk, 2]
+                    rad_px = p.h * p.fx / work[kk, 2]
             elif x < p.p_quorum + p.p_recruit and total > 0.0:
                 kk = _pick(cum, m, np.random.random() * total)
                 rad_px = max(2.0 * p.r_fine, 0.25 * p.h * p.fx / work[kk, 2])

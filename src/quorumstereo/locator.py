@@ -101,8 +101,7 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
                                                            else int(config.uniqueness_span_px)) if levels > 0 else 0,
         floor_skip=2.0 if config.floor_skip_similarity is None else float(config.floor_skip_similarity),
         floor_slope=float(rig.focal_baseline / (rig.fy * rig.mount_height_m)) if rig.mount_height_m else 0.0,
-        repel=float(config.barren_repulsion),
-        flat_std=float(config.flat_receptor_std),
+        repel=float(config.barren_repulsion), flat_std=float(config.flat_receptor_std),
         edge_recruit=bool(config.edge_recruitment), p_entry=0.0, entry_strip=float(config.entry_strip_px),
         receptor_half_u=3)
 

@@ -946,7 +946,7 @@ class MotionPolicy:
         bearing, dist = goal_bearing(carrot, T)
         if not plan.detour:
             return bearing, None, dist
-        note = f"{plan.reason}"
+        note = plan.reason
         if plan.nearest_xz is not None:
             # what the route bends around: the nearest known point, and what it is
             rel = plan.nearest_xz - pos
