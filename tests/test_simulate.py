@@ -196,3 +196,33 @@ def test_reached_is_judged_on_the_true_pose():
     # the same room with the policy's usual tolerance reaches the goal for real
     res = simulate_room(room, rig=rig, max_steps=150, stream=False)
     assert res.reached and not res.believed_reached and res.final_distance_m <= 0.3
+
+
+def _pole_detail(tex) -> float:
+    """Fine texture on a rendered pole's face: std of the image minus its 9x9 blur, inside it."""
+    import cv2
+
+    rig = StereoRig.seed()
+    scene = synth.Scene(obstacles=(synth.Pole(0.0, 1.5, 0.028, 1.8, tex),), floor_y_m=FLOOR)
+    left, _ = synth.render_images(scene, rig, seed=1)
+    grey = (left if left.ndim == 2 else left.mean(axis=2)).astype(float)
+    u0, half = rig.fx * (rig.baseline_m / 2) / 1.5 + rig.cx0, rig.fx * 0.028 / 1.5
+    band = grey[200:300, int(u0 - half + 4):int(u0 + half - 3)]
+    return float((band - cv2.blur(band, (9, 9)))[4:-4, 4:-4].std())
+
+
+@pytest.mark.parametrize("seed", [5, 6])
+def test_thin_parts_of_rooms_are_textured_at_their_own_scale(seed):
+    # a pole with a wall's texture tile (0.45-0.8 m) rendered nearly plain: the coarse octaves
+    # span its width; one tile round it patterns it as a box's face
+    from quorumstereo.simulate import _SURFACE_SCALE_M, _thin_texture
+
+    wall = synth.Texture(kind="noise", scale_m=float(np.mean(_SURFACE_SCALE_M)), color_bgr=(0.25, 0.25, 0.3),
+                         contrast=0.75, seed=seed)
+    thin = _thin_texture(wall, 2 * math.pi * 0.028)
+    assert thin.scale_m == pytest.approx(2 * math.pi * 0.028) and replace(thin, scale_m=wall.scale_m) == wall
+    assert _pole_detail(thin) > 1.3 * _pole_detail(wall)
+    rig = StereoRig.seed()
+    poles = [o for i in range(12) for o in make_room(room_seed(0, i), index=i, rig=rig).scene.obstacles
+             if isinstance(o, synth.Pole)]
+    assert poles and all(o.texture.scale_m == pytest.approx(2 * math.pi * o.radius_m) for o in poles)

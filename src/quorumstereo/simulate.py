@@ -393,7 +393,8 @@ def make_room(seed: int, *, index: int = 0, n_static=(3, 8), n_moving=(0, 2), ri
     (checked on a grid; a room that fails is drawn again). Moving obstacles (boxes and
     cylinders) cross the room sideways at 0.15 to 0.35 m/s on a segment clear of the static
     ones. Textures are aperiodic noise (a surface without texture is invisible to any stereo
-    matcher, and a repeating one shows ghosts).
+    matcher, and a repeating one shows ghosts); a thin part (a pole, a table's legs) has one
+    texture tile round it, a wall or a box face tiles of 0.45 to 0.8 m.
 
     Parameters
     ----------
@@ -497,13 +498,27 @@ def _random_obstacle(rng, kinds, weights, robot_height_m: float):
     if kind == "cylinder":
         return synth.Cylinder(0.0, 0.0, float(rng.uniform(0.08, 0.3)), float(rng.uniform(0.3, 1.2)), tex)
     if kind == "pole":
-        return synth.Pole(0.0, 0.0, float(rng.uniform(0.015, 0.04)), float(rng.uniform(1.2, 2.2)), tex)
+        r = float(rng.uniform(0.015, 0.04))
+        return synth.Pole(0.0, 0.0, r, float(rng.uniform(1.2, 2.2)), _thin_texture(tex, 2 * math.pi * r))
     # tables: high enough to drive under (between the legs), or too low to
     high = rng.random() < 0.5
     h = float(rng.uniform(robot_height_m + 0.12, robot_height_m + 0.3)) if high else float(rng.uniform(0.4, 0.5))
-    return synth.Table(0.0, 0.0, (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.45, 0.8))), h,
-                       float(rng.uniform(0.03, 0.05)), float(rng.uniform(0.04, 0.07)), yaw, tex,
-                       synth._random_texture(rng, kinds, weights, _SURFACE_SCALE_M))
+    size = (float(rng.uniform(0.6, 1.2)), float(rng.uniform(0.45, 0.8)))
+    top, leg = float(rng.uniform(0.03, 0.05)), float(rng.uniform(0.04, 0.07))
+    return synth.Table(0.0, 0.0, size, h, top, leg, yaw, tex,
+                       _thin_texture(synth._random_texture(rng, kinds, weights, _SURFACE_SCALE_M), 4 * leg))
+
+
+def _thin_texture(tex, perimeter_m: float):
+    """The texture of a thin part (a pole, a table's legs): one tile round it.
+
+    With the tiles of walls and boxes (``_SURFACE_SCALE_M``, 10 to 50 times a pole's width),
+    the coarse octaves of the noise span the whole visible width of a pole and the fine ones
+    are faint: it rendered nearly plain, against the rooms' stated design (every surface
+    textured; a plain pole is invisible to a matcher but for its two silhouette edges). Drawn
+    from the same numbers, so the rest of the room is unchanged.
+    """
+    return replace(tex, scale_m=float(perimeter_m))
 
 
 def _fits(new: Sequence[Shape], shapes: Sequence[Shape], bounds, keep_clear, *, keep_away: float,
@@ -706,7 +721,9 @@ class RoomResult:
     ``reached`` is judged on the robot's TRUE pose (its centre within the goal radius);
     ``believed_reached`` says the policy stopped at the goal by its odometry while the true
     pose was not there (a failure: ``reached`` is then false). ``plan_ms_max`` is the longest
-    route search (after the first frame).
+    route search (after the first frame). ``mover_wait_steps`` counts the steps a moving
+    obstacle stood still to yield to the robot (summed over the movers): a robot and a mover
+    waiting for each other show here.
     """
 
     index: int
@@ -735,6 +752,7 @@ class RoomResult:
     collision_with: tuple = ()
     believed_reached: bool = False
     plan_ms_max: float = 0.0
+    mover_wait_steps: int = 0
 
     def to_dict(self) -> dict:
         from .result import _clean
@@ -867,6 +885,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     reached = False
     believed = 0  # consecutive steps the policy has stopped at the goal by its odometry
     plan_ms = []
+    mover_waits = 0
     writer = _Animation(video, room, rig, pcfg, size_px=video_size_px) if video else None
     t_start = time.perf_counter()
     step = 0
@@ -947,6 +966,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                 sh = obstacle_shapes(o, m.obstacle, floor_y_m=floor_y, height_m=height)
                 if all(clearance(r, s) > mover_yield_m for r in way for s in sh):
                     progress[k] = p_new
+                else:
+                    mover_waits += 1
             moved_scene = room.scene_at(progress)
             moved = static_shapes + [s for m in room.movers
                                      for s in obstacle_shapes(moved_scene.obstacles[m.obstacle], m.obstacle,
@@ -992,7 +1013,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         mean_points=float(np.mean(n_points)) if n_points else 0.0,
         pose_drift_m=float(math.hypot(x - bx, z - bz)), collision_steps=tuple(coll_steps),
         collision_with=tuple(coll_with), believed_reached=bool(believed > 0 and not reached),
-        plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0)
+        plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0, mover_wait_steps=int(mover_waits))
 
 
 # ============================================================================ animation
