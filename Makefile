@@ -4,7 +4,7 @@ VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test bench how-good env clean
+.PHONY: demo test bench how-good env clean clean-cache
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -27,5 +27,9 @@ bench: $(STAMP)
 how-good: $(STAMP)
 	$(BIN)/quorumstereo eval --how-good --workers 2 --readme README.md
 
-clean:
+# numba's compiled functions (a kernel edited in one file leaves stale callers in another)
+clean-cache:
+	rm -f src/quorumstereo/__pycache__/*.nbi src/quorumstereo/__pycache__/*.nbc
+
+clean: clean-cache
 	rm -rf $(VENV) demo-output .pytest_cache

@@ -151,3 +151,50 @@ def test_widest_window_fits_the_engine_scratch():
     want = slow_zncc(L, R, 150, 40, d_lo, d_hi, r)
     np.testing.assert_allclose(buf.scratch[:n], want, atol=1e-7)
     assert int(np.argmax(buf.scratch[:n])) == 12
+
+
+def exact_zncc(L, R, u, v, d_lo, d_hi, r):
+    """ZNCC from exact integer window sums, in the kernel's float64 formula."""
+    out = []
+    a = L[v - r:v + r + 1, u - r:u + r + 1].astype(np.int64)
+    n = float(a.size)
+    sl, sl2 = float(a.sum()), float((a * a).sum())
+    var_l = n * sl2 - sl * sl
+    for d in range(d_lo, d_hi + 1):
+        b = R[v - r:v + r + 1, u - d - r:u - d + r + 1].astype(np.int64)
+        r1, r2, lr = float(b.sum()), float((b * b).sum()), float((a * b).sum())
+        var_r = n * r2 - r1 * r1
+        out.append(0.0 if var_l <= 0.5 or var_r <= 0.5 else (n * lr - sl * r1) / np.sqrt(var_l * var_r))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("r", [1, 2, 4, 7, 12])
+@pytest.mark.parametrize("d_lo, d_hi", [(0, 40), (10, 14), (20, 20)])
+def test_zncc_kernel_is_exact(pair, r, d_lo, d_hi):
+    """The window sums are integers, exact however the compiler fuses or orders them (the
+    kernels may use fused multiply-adds): the scores equal those of exact sums to the bit."""
+    rng = np.random.default_rng(5)
+    L = rng.integers(0, 256, (80, 160), dtype=np.uint8)
+    R = rng.integers(0, 256, (80, 160), dtype=np.uint8)
+    for u, v in [(100, 40), (80, 30)]:
+        got = zncc_ray(L, R, u, v, d_lo, d_hi, radius=r)
+        np.testing.assert_array_equal(got, exact_zncc(L, R, u, v, d_lo, d_hi, r))
+
+
+def test_best_two_peaks_matches_the_obvious_version():
+    from quorumstereo.kernels import _best_two_peaks
+
+    def slow(scores, n, excl):
+        s = np.asarray(scores[:n])
+        if n == 0:
+            return -1, -1e300, -1e300
+        best = int(np.argmax(s))  # the first of equals
+        far = [s[k] for k in range(n) if abs(k - best) > excl]
+        return best, float(s[best]), float(max(far)) if far else -1e300
+
+    rng = np.random.default_rng(3)
+    for trial in range(3000):
+        n = int(rng.integers(0, 30))
+        excl = int(rng.integers(0, 3))
+        scores = np.round(rng.normal(size=32), 1)  # rounded: ties happen
+        assert _best_two_peaks(scores, n, excl) == slow(scores, n, excl)

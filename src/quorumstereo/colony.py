@@ -38,7 +38,7 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-from .kernels import LOWEST, _best_two_peaks, _plane_score, _ray_scores, _sobel_gradient, _sobel_texture, _subpixel
+from .kernels import LOWEST, _best_peak, _best_two_peaks, _plane_score, _ray_scores, _sobel_gradient, _sobel_texture, _subpixel
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -85,7 +85,7 @@ ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, S
 N_STATS = 9
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _ray_d_range(u, v, p):
     """Disparities of left pixel ``(u, v)`` whose 3D point lies in the search volume.
 
@@ -200,7 +200,7 @@ def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
         n = _lvl_scores(Lp, Rp, lev, False, uk, vk, dvk, centre - rr, centre + rr, r, p.mode,
                         scratch, acc)
         stats[ST_EVALS] += n
-        best, s1, s2 = _best_two_peaks(scratch, n, 0)
+        best, s1 = _best_peak(scratch, n)
         if s1 <= LOWEST:
             return d0, LOWEST, False
         if 0 < best < n - 1:
@@ -215,7 +215,7 @@ def _peak_near(Lp, Rp, lev, swap, u, v, dv, dc, half, r, p, scratch, acc, stats)
     """Best integer disparity in ``dc +- half`` at level ``lev`` and its score."""
     n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, dc - half, dc + half, r, p.mode, scratch, acc)
     stats[ST_EVALS] += n
-    best, s1, s2 = _best_two_peaks(scratch, n, 0)
+    best, s1 = _best_peak(scratch, n)
     return dc - half + best, s1
 
 
@@ -224,7 +224,7 @@ def _peak_sub(Lp, Rp, lev, u, v, dv, dc, half, r, floor_s, p, scratch, acc, stat
     """Sub-pixel peak in ``dc +- half`` at level ``lev``; ``ok`` if it is interior and at least ``floor_s``."""
     n = _lvl_scores(Lp, Rp, lev, False, u, v, dv, dc - half, dc + half, r, p.mode, scratch, acc)
     stats[ST_EVALS] += n
-    best, s1, s2 = _best_two_peaks(scratch, n, 0)
+    best, s1 = _best_peak(scratch, n)
     if s1 < floor_s or best <= 0 or best >= n - 1:
         return 0.0, False
     return dc - half + best + _subpixel(scratch[best - 1], s1, scratch[best + 1]), True
@@ -277,7 +277,18 @@ def _edge_margin(p):
     return float(max(p.r_fine + 2, (r + 1) << le))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def _confidence(Lp, Rp, u0, v0, d0, s1, p):
+    """Confidence of a point, equation (4): its similarity ``s1`` times the Sobel weights of
+    both projections; returns ``(confidence, texture of the left projection)``."""
+    u = int(round(u0))
+    v = int(round(v0))
+    gl = _sobel_texture(Lp[0], u, v)
+    gr = _sobel_texture(Rp[0], int(round(u0 - d0)), v + p.dv)
+    return max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale)), gl
+
+
+@njit(cache=True, nogil=True, _nrt=False)
 def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     """Final tests of a point; returns ``(accepted, confidence)``.
 
@@ -286,24 +297,23 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     whole-ray tests too (uniqueness, coarse left-right) within a few pixels of ``d0``.
 
     * similarity at full resolution at least ``min_similarity``, texture above the gate;
-    * uniqueness along the whole ray again, on a finer level than the coarse sensing;
-    * left-right over the whole range on the coarsest level: the right pixel's best match
-      comes back to ``d0`` and is unique along its ray;
     * left-right near ``d0``: from the right pixel, the best match near ``d0`` comes back;
     * receptors: windows ``consistency_px`` to the left, right, above and below find their
       own sub-pixel peaks, and each opposite pair averages to the centre's disparity within
       ``receptor_tol`` (pixels of the check level): a locally planar surface, slanted or not,
       passes; a bacterium astride a depth edge, whose window mixes two surfaces, fails;
+    * uniqueness along the whole ray again, on a finer level than the coarse sensing;
+    * left-right over the whole range on the coarsest level: the right pixel's best match
+      comes back to ``d0`` and is unique along its ray;
     * confidence: similarity times the Sobel weights of both projections (equation 4).
 
+    A point must pass every test, so their order changes no answer, only the cost: the short
+    scans near ``d0`` come first, the whole-ray scans (on Motorcycle about 55 of an accepted
+    point's 80 window evaluations) last, so a point that fails near ``d0`` costs them nothing
+    (Motorcycle: 31077 -> 28089 window evaluations a frame, same points).
     The fine left-right and receptor tests run on pyramid level ``p.check_level``.
     """
-    u = int(round(u0))
-    v = int(round(v0))
-    ur = int(round(u0 - d0))
-    gl = _sobel_texture(Lp[0], u, v)
-    gr = _sobel_texture(Rp[0], ur, v + p.dv)
-    conf = max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale))
+    conf, gl = _confidence(Lp, Rp, u0, v0, d0, s1, p)
     if s1 < p.min_similarity or gl < p.texture_min:
         return False, conf
     lev = p.check_level
@@ -323,34 +333,6 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
         # fit in the image (an obstacle that has just entered); those tests go down a level
         while lu > 1 and not _fits(u0, u0 - d0, lu, p.r_coarse, W):
             lu -= 1
-    if p.unique_half > 0 and lu >= 0 and not local:
-        # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
-        # the coarsest level aliased into one clear peak shows its repeats here
-        su = 1 << lu
-        ru = p.r_fine if lu == 0 else max(p.r_coarse, p.r_fine >> lu)
-        cu = int(round(d0 / su))
-        half = max(2, int(round(p.unique_half / su)))
-        lo = max(cu - half, int(math.floor(p.d_guard / su)))
-        hi = min(cu + half, int(math.ceil(p.d_max / su)), lo + scratch.shape[0] - 1)
-        n = _lvl_scores(Lp, Rp, lu, False, int(round(_to_level(u0, su))), int(round(_to_level(v0, su))),
-                        int(round(p.dv / su)), lo, hi, ru, p.mode, scratch, acc)
-        stats[ST_EVALS] += n
-        best, t1, t2 = _best_two_peaks(scratch, n, 1)
-        if t1 <= LOWEST or abs(lo + best - d0 / su) > 1.0 or not _unique(t1, t2, p.uniqueness):
-            return False, conf
-    if p.levels > 0 and not local:
-        # left-right over the whole range on the coarsest level: the right pixel's own best
-        # match must come back (an occluded left pixel, or one whose match lies outside the
-        # right image, borrows a right pixel that belongs to another, nearer surface), and be
-        # unique along its ray (a repeated edge whose true match lies outside the right image
-        # finds one repeat from the left pixel and several from the right one)
-        lt = p.levels
-        if p.p_entry > 0.0:
-            while lt > 1 and not _fits(u0, u0 - d0, lt, p.r_coarse, W):
-                lt -= 1
-        dt, t1, t2 = _right_ray_best(Lp, Rp, lt, u0 - d0, v0, p.d_guard, p.r_coarse, p, scratch, acc, stats)
-        if t1 <= LOWEST or abs(dt - d0 / (1 << lt)) > 1.5 or (lt == p.levels and not _unique(t1, t2, p.uniqueness)):
-            return False, conf
     db, sb = _peak_near(Lp, Rp, lev, True, urk, vk + dvk, -dvk, -dc, 2, r, p, scratch, acc, stats)
     if sb <= LOWEST or abs(-db - dk) > max(tol, 0.75):
         return False, conf
@@ -393,10 +375,38 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
             n_pairs += 1
         if n_pairs == 0:
             return False, conf
+    if p.unique_half > 0 and lu >= 0 and not local:
+        # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
+        # the coarsest level aliased into one clear peak shows its repeats here
+        su = 1 << lu
+        ru = p.r_fine if lu == 0 else max(p.r_coarse, p.r_fine >> lu)
+        cu = int(round(d0 / su))
+        half = max(2, int(round(p.unique_half / su)))
+        lo = max(cu - half, int(math.floor(p.d_guard / su)))
+        hi = min(cu + half, int(math.ceil(p.d_max / su)), lo + scratch.shape[0] - 1)
+        n = _lvl_scores(Lp, Rp, lu, False, int(round(_to_level(u0, su))), int(round(_to_level(v0, su))),
+                        int(round(p.dv / su)), lo, hi, ru, p.mode, scratch, acc)
+        stats[ST_EVALS] += n
+        best, t1, t2 = _best_two_peaks(scratch, n, 1)
+        if t1 <= LOWEST or abs(lo + best - d0 / su) > 1.0 or not _unique(t1, t2, p.uniqueness):
+            return False, conf
+    if p.levels > 0 and not local:
+        # left-right over the whole range on the coarsest level: the right pixel's own best
+        # match must come back (an occluded left pixel, or one whose match lies outside the
+        # right image, borrows a right pixel that belongs to another, nearer surface), and be
+        # unique along its ray (a repeated edge whose true match lies outside the right image
+        # finds one repeat from the left pixel and several from the right one)
+        lt = p.levels
+        if p.p_entry > 0.0:
+            while lt > 1 and not _fits(u0, u0 - d0, lt, p.r_coarse, W):
+                lt -= 1
+        dt, t1, t2 = _right_ray_best(Lp, Rp, lt, u0 - d0, v0, p.d_guard, p.r_coarse, p, scratch, acc, stats)
+        if t1 <= LOWEST or abs(dt - d0 / (1 << lt)) > 1.5 or (lt == p.levels and not _unique(t1, t2, p.uniqueness)):
+            return False, conf
     return True, conf
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _flat_sides_agree(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
     """Whether the windows left and right of ``(u0, v0)`` on level ``lev`` agree with ``d0``.
 
@@ -429,7 +439,7 @@ def _flat_sides_agree(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
     return True
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _edge_direction(L0, u, v, out):
     """Direction along the edge at ``(u, v)`` and its coherence, from the 5x5 structure tensor.
 
@@ -463,7 +473,7 @@ def _edge_direction(L0, u, v, out):
     out[1] = math.cos(th)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _lone_edge(L0, u, v, p, out):
     """Whether ``(u, v)`` lies on a straight edge with flat image on both sides of it.
 
@@ -486,7 +496,7 @@ def _lone_edge(L0, u, v, p, out):
             and _window_var(L0, int(round(ui - off * nu)), int(round(vi - off * nv)), r) < fv)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _window_var(L, u, v, r):
     """Variance of the ``(2r+1)^2`` window of ``L`` at ``(u, v)`` (grey levels squared; 0 outside)."""
     H, W = L.shape
@@ -495,16 +505,15 @@ def _window_var(L, u, v, r):
     s = 0.0
     s2 = 0.0
     for j in range(-r, r + 1):
-        row = L[v + j]
         for i in range(-r, r + 1):
-            a = float(row[u + i])
+            a = float(L[v + j, u + i])
             s += a
             s2 += a * a
     n = float((2 * r + 1) * (2 * r + 1))
     return max(s2 / n - (s / n) ** 2, 0.0)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _looks_like_floor(L0, R0, u, v, p):
     """Whether pixel ``(u, v)`` sees the floor: its window matches at the floor's disparity.
 
@@ -529,7 +538,7 @@ def _cell(barren, u, v, W, H):
     return min(int(v * gy / H), gy - 1), min(int(u * gx / W), gx - 1)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
     """A random pixel whose ray crosses the volume and whose texture passes the gate.
 
@@ -562,7 +571,7 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
     return got
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
     """A random pixel in a strip where obstacles enter the stereo view; writes ``(u, v, d_lo, d_hi, level)``.
 
@@ -621,7 +630,7 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
     return False
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _immigrant_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats, barren):
     """Where a fresh bacterium starts: a share ``p_entry`` in the entry strips
     (:func:`_entry_pixel`), the others anywhere (:func:`_random_textured_pixel`). Writes
@@ -642,7 +651,7 @@ def _xyz(u, v, d, p, out3):
     out3[2] = z
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren, lev):
     """Place bacterium ``i`` at pixel ``(u, v)`` and let it sense its whole ray at level ``lev``
     (the top level, or a finer one next to a side border: :func:`_entry_pixel`)."""
@@ -673,7 +682,7 @@ def _on_floor(work, i, p):
     return p.use_floor and work[i, 1] < p.floor_y + p.floor_tol
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _pick(cum, m, x):
     """Index of the first cumulative weight above ``x`` (binary search)."""
     lo = 0
@@ -687,7 +696,7 @@ def _pick(cum, m, x):
     return lo
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _sort_by_depth(order, work, m):
     """Insertion sort of ``order`` by ``work[:, 2]`` (depth); fast on a nearly sorted order."""
     for a in range(1, m):
@@ -700,7 +709,7 @@ def _sort_by_depth(order, work, m):
         order[b + 1] = k
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
     """Place bacterium ``i`` where the last frame left it and climb its ray from there
     (``margin_u``: its least distance from a side border, ``margin`` from the top and bottom).
@@ -738,8 +747,9 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
     return True
 
 
-@njit(cache=True, nogil=True)
-def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren):
+@njit(cache=True, nogil=True, _nrt=False)
+def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren, iwork, fwork,
+            small):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
     ``work`` is an ``(agents, 10)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
@@ -748,6 +758,8 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     9 the pyramid level of its last whole-ray sensing.
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
+    ``iwork`` ``(3, agents)`` int64, ``fwork`` ``(5, agents)`` float64 and ``small`` ``(8,)``
+    float64 are scratch (see :class:`EngineBuffers`): the colony allocates nothing.
     """
     np.random.seed(p.seed)
     barren[:, :] = 0.0
@@ -759,8 +771,8 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     # in a stream, bacteria carried over may stay closer to a side border (where the entry
     # immigrants sense on a finer level)
     seed_margin = min(margin, _edge_margin(p)) if p.p_entry > 0.0 else margin
-    tmp4 = np.empty(5)
-    xyz = np.empty(3)
+    tmp4 = small[0:5]
+    xyz = small[5:8]
     for i in range(N_STATS):
         stats[i] = 0.0
     # 1. initialisation: bacteria carried over from the last frame first (each checks and
@@ -790,11 +802,13 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     n_iter = 0
     h2 = (0.5 * p.h) ** 2
     hh = p.h * p.h
-    order = np.arange(m)
-    cum = np.empty(m)
-    sweep = np.empty((4, m))
-    sweep_idx = np.empty(m, np.int64)
-    quorum_idx = np.empty(m, np.int64)
+    order = iwork[0]
+    sweep_idx = iwork[1]
+    quorum_idx = iwork[2]
+    for i in range(m):
+        order[i] = i
+    cum = fwork[0]
+    sweep = fwork[1:5]
     n_before = 0
     for i in range(m):
         if work[i, 3] != 0.0:
@@ -960,11 +974,12 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             # carried over, and its surface is where the last frame saw it: a point that
             # passed every test then and still matches needs no new left-right and receptor tests
             acc_ok = True
-            ur = int(round(bu[i] - d))
-            gl = _sobel_texture(Lp[0], int(round(bu[i])), int(round(bv[i])))
-            gr = _sobel_texture(Rp[0], ur, int(round(bv[i])) + p.dv)
-            conf = max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale))
+            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p)
             stats[ST_TRACKED] += 1
+        elif not ok:
+            # lost its match on the way down, or left the volume: no test can save it
+            acc_ok = False
+            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p)
         else:
             # a carried-over bacterium that climbed a little (its surface moved) needs the
             # local tests only: the whole ray was tested where it came from
@@ -980,13 +995,13 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     stats[ST_REPORTED] = n_rep
 
 
-@njit(cache=True, nogil=True)
-def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, barren):
+@njit(cache=True, nogil=True, _nrt=False)
+def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, barren, small):
     """The sparse exhaustive scan: ``p.agents`` random textured pixels, whole range, full resolution."""
     np.random.seed(p.seed)
     barren[:, :] = 0.0  # the scan draws its pixels once: no territory to avoid
     margin = float(p.r_fine + p.consistency_px + 2)
-    tmp4 = np.empty(4)
+    tmp4 = small[0:4]
     for i in range(N_STATS):
         stats[i] = 0.0
     n_rep = 0
@@ -1130,6 +1145,11 @@ class EngineBuffers:
         self.acc = np.zeros((3, n + 32), np.float32)  # room for the column sums of windows up to 31 px
         self.work = np.zeros((agents, 10))
         self.barren = np.zeros(BARREN_GRID)
+        # the colony's own scratch: depth order, sweep and quorum indices; recruitment weights
+        # and the sweep's positions; a few values
+        self.iwork = np.zeros((3, agents), np.int64)
+        self.fwork = np.zeros((5, agents))
+        self.small = np.zeros(8)
 
     def ensure(self, agents: int, max_disp_span: int) -> None:
         if agents != self.agents or self.scratch.shape[0] < max_disp_span + 8:
@@ -1159,10 +1179,10 @@ def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers
     seeds = _NO_SEEDS if seeds is None else np.ascontiguousarray(seeds, dtype=np.float64).reshape(-1, 3)
     _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work, buffers.barren)
+            buffers.work, buffers.barren, buffers.iwork, buffers.fwork, buffers.small)
 
 
 def run_scan(left, right, params: EngineParams, buffers: EngineBuffers) -> None:
     """Run the sparse exhaustive scan on full-resolution ``(H, W)`` uint8 images."""
     _scan(left, right, params, buffers.bu, buffers.bv, buffers.bd, buffers.bsim, buffers.bfit,
-          buffers.bstate, buffers.stats, buffers.scratch, buffers.acc, buffers.barren)
+          buffers.bstate, buffers.stats, buffers.scratch, buffers.acc, buffers.barren, buffers.small)

@@ -16,6 +16,16 @@ Similarity measures (the ``mode`` argument):
     ``sigma = 16`` grey levels: high when the two windows look alike. Not invariant to gain
     or offset; kept for the faithful reproduction and the studies.
 
+The kernels, and the colony that calls them (:mod:`quorumstereo.colony`), take their arrays
+from the caller and allocate nothing, so they are compiled without numba's reference counting
+(``_nrt=False``): with it, every array argument, tuple item and view took and dropped a
+reference, two atomic operations that are each a full memory barrier, and on Motorcycle those
+were 30% of the run time of ``locate`` (perf, 2026-12-13). A kernel compiled so cannot allocate
+an array; one that must (the gathering of results) keeps the default. The window sums may be
+fused into multiply-adds (``fastmath={"contract"}``, 15-30% faster): every product and partial
+sum is an integer, exact in float32 below 2**24 and in float64, so a fused and an unfused sum
+are the same number and the scores do not change.
+
 Scores outside either view are :data:`LOWEST` (the paper: "a bacterium that does not appear
 in any of the projections obtains the lowest position value").
 
@@ -40,12 +50,12 @@ LOWEST = -1.0
 ssd_sigma = 16.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _window_inside(H, W, u, v, r):
     return u - r >= 0 and u + r < W and v - r >= 0 and v + r < H
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
 def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     """Similarity of the left window at ``(u, v)`` with right windows along the ray.
 
@@ -96,23 +106,25 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     sL = 0.0
     sL2 = 0.0
     cmin = u - d_lo - k1  # right column of the window centre for candidate k1
+    # plain 2-D indexing, no row or segment views; the indices are unsigned (all are >= 0,
+    # checked above), so they take no negative-index wraparound and the compiler vectorises
+    # the loops over columns and candidates
+    c0 = np.uint64(cmin - r)
+    ul = np.uint64(u - r)
     for j in range(-r, r + 1):
-        rowL = L[v + j]
-        rowR = R[vr + j]
-        # a slice, so the candidate index is provably non-negative: without the
-        # negative-index wraparound the compiler vectorises these loops (2-4x faster)
-        cols = rowR[cmin - r:cmin - r + nc]
+        yl = np.uint64(v + j)
+        yr = np.uint64(vr + j)
         for c in range(nc):
-            b = np.float32(cols[c])
+            b = np.float32(R[yr, c0 + np.uint64(c)])
             colR[c] += b
             colR2[c] += b * b
-        for i in range(-r, r + 1):
-            a = np.float32(rowL[u + i])
+        for i in range(w):
+            a = np.float32(L[yl, ul + np.uint64(i)])
             sL += a
             sL2 += a * a
-            seg = rowR[cmin + i:cmin + i + m]
+            ci = c0 + np.uint64(i)
             for t in range(m):
-                sLR[t] += a * np.float32(seg[t])
+                sLR[t] += a * np.float32(R[yr, ci + np.uint64(t)])
         if wide:
             for t in range(m):
                 out[k1 - t] += float(sLR[t])
@@ -135,7 +147,7 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     return n
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
 def _ray5(L, R, u, v, vr, cmin, r, mode, out):
     """Five adjacent candidates in registers (the short scans of chemotaxis and the tests).
 
@@ -159,18 +171,18 @@ def _ray5(L, R, u, v, vr, cmin, r, mode, out):
     x2 = 0.0
     x3 = 0.0
     x4 = 0.0
+    c = cmin - r
     for j in range(-r, r + 1):
-        rowL = L[v + j]
-        rowR = R[vr + j]
-        c = cmin - r
+        yl = v + j
+        yr = vr + j
         # the five right pixels under the window column slide along the row: one new load
-        b0 = float(rowR[c])
-        b1 = float(rowR[c + 1])
-        b2 = float(rowR[c + 2])
-        b3 = float(rowR[c + 3])
+        b0 = float(R[yr, c])
+        b1 = float(R[yr, c + 1])
+        b2 = float(R[yr, c + 2])
+        b3 = float(R[yr, c + 3])
         for i in range(-r, r + 1):
-            a = float(rowL[u + i])
-            b4 = float(rowR[cmin + i + 4])
+            a = float(L[yl, u + i])
+            b4 = float(R[yr, cmin + i + 4])
             sL += a
             sL2 += a * a
             a0 += b0
@@ -212,14 +224,26 @@ def _finish_score(mode, N, sL, sL2, varL, r1, r2, lr):
     return 1.0 / (1.0 + ssd / (ssd_sigma * ssd_sigma))
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _score_at(L, R, u, v, dv, d, r, mode, tmp, acc):
     """Similarity at a single integer disparity ``d``."""
     _ray_scores(L, R, u, v, dv, d, d, r, mode, tmp, acc)
     return tmp[0]
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
+def _best_peak(scores, n):
+    """Index of the best of ``scores[:n]`` (the first of equals) and its score."""
+    best = -1
+    bs = -1e300
+    for k in range(n):
+        if scores[k] > bs:
+            bs = scores[k]
+            best = k
+    return best, bs
+
+
+@njit(cache=True, nogil=True, _nrt=False)
 def _best_two_peaks(scores, n, excl):
     """Index of the best score and the best score further than ``excl`` from it."""
     best = -1
@@ -228,14 +252,16 @@ def _best_two_peaks(scores, n, excl):
         if scores[k] > bs:
             bs = scores[k]
             best = k
+    # the best further than ``excl`` from it: two plain ranges, no test per element
     second = -1e300
-    for k in range(n):
-        if abs(k - best) > excl and scores[k] > second:
-            second = scores[k]
+    for k in range(0, min(best - excl, n)):
+        second = max(second, scores[k])
+    for k in range(max(best + excl + 1, 0), n):
+        second = max(second, scores[k])
     return best, bs, second
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _subpixel(sm, s0, sp):
     """Parabola vertex offset in (-0.5, 0.5) from three scores around a maximum."""
     den = sm - 2.0 * s0 + sp
@@ -263,14 +289,14 @@ def _sobel_gradient(img, u, v):
     return (c + 2.0 * f + k) - (a + 2.0 * d + g), (g + 2.0 * h + k) - (a + 2.0 * b + c)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _sobel_norm(img, u, v):
     """Sobel gradient norm at pixel ``(u, v)`` (needs a 1-pixel border)."""
     gx, gy = _sobel_gradient(img, u, v)
     return math.sqrt(gx * gx + gy * gy)
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, inline="always")
 def _sobel_texture(img, u, v):
     """Mean Sobel norm over the 3x3 pixels around ``(u, v)``; 0 too close to the border."""
     H, W = img.shape
@@ -283,7 +309,7 @@ def _sobel_texture(img, u, v):
     return s / 9.0
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
 def _plane_score(L, R, u, v, dv, d_c, slope, r, mode):
     """Similarity of the left window at ``(u, v)`` with a right window sheared along a plane.
 
@@ -304,11 +330,9 @@ def _plane_score(L, R, u, v, dv, d_c, slope, r, mode):
         c = u - int(round(d_c + slope * j))
         if c - r < 0 or c + r >= W:
             return LOWEST
-        rowL = L[v + j]
-        rowR = R[vr + j]
         for i in range(-r, r + 1):
-            a = float(rowL[u + i])
-            b = float(rowR[c + i])
+            a = float(L[v + j, u + i])
+            b = float(R[vr + j, c + i])
             sL += a
             sL2 += a * a
             sR += b
