@@ -65,11 +65,39 @@ def _bm_disparities(rig) -> int:
     return int(max(16, math.ceil(hi / 16.0) * 16))
 
 
+def rotation(methods, k: int) -> list:
+    """The methods in the order of timing round ``k``: row ``k`` of a Williams design.
+
+    A method timed right after a heavy one runs slower (measured on Motorcycle: ``locate``
+    takes 1.4 ms after nothing, 1.55 ms after the scan, 1.7 ms after StereoBM and 2.1 ms after
+    StereoSGBM, whose long vectorised run leaves the core slower and the caches cold). In a
+    Williams design (a balanced Latin square: ``n`` rows for ``n`` methods, ``2n`` if ``n`` is
+    odd) every method follows every other one equally often, so none always takes the place
+    after the heaviest one, as a fixed order or a mere rotation of it would.
+    """
+    order = list(methods)
+    n = len(order)
+    if n < 2:
+        return order
+    first = [0]
+    lo, hi = 1, n - 1
+    while len(first) < n:
+        first.append(lo)
+        lo += 1
+        if len(first) < n:
+            first.append(hi)
+            hi -= 1
+    rows = [[(f + r) % n for f in first] for r in range(n)]
+    if n % 2:
+        rows += [row[::-1] for row in rows]
+    return [order[i] for i in rows[k % len(rows)]]
+
+
 def _median_ms(samples: list[float]) -> float:
     return float(np.median(samples)) * 1e3
 
 
-def bench_scene(scene: Scene, *, repeats: int = 7, config: LocatorConfig | None = None,
+def bench_scene(scene: Scene, *, repeats: int = 10, config: LocatorConfig | None = None,
                 methods=METHODS) -> list[BenchRow]:
     """Benchmark the methods on one scene; returns one row per method."""
     unknown = set(methods) - set(METHODS)
@@ -120,8 +148,8 @@ def bench_scene(scene: Scene, *, repeats: int = 7, config: LocatorConfig | None 
     }
     times = {m: [] for m in methods}
     last = {}
-    for _ in range(repeats):
-        for m in methods:
+    for k in range(repeats):
+        for m in rotation(methods, k):
             t = time.perf_counter()
             last[m] = runners[m]()
             times[m].append(time.perf_counter() - t)
@@ -235,7 +263,7 @@ def benchmark_scene(*, box_z_m: float = 1.5, seed: int = 7) -> Scene:
                  right=pair.right, rig=rig, disparity_gt=gt, mask_nocc=None, extras=None)
 
 
-def run_bench(scenes: list[Scene], *, repeats: int = 7, config: LocatorConfig | None = None,
+def run_bench(scenes: list[Scene], *, repeats: int = 10, config: LocatorConfig | None = None,
               progress=None) -> tuple[list[BenchRow], list[dict]]:
     """Benchmark every scene; returns the rows and the per-method summary."""
     rows = []

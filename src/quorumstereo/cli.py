@@ -125,7 +125,7 @@ def command_demo(*, out: str = "demo-output", config=None) -> int:
     return EXIT_OK
 
 
-def command_bench(root: str | None = None, *, repeats: int = 7, json_out: str | None = None,
+def command_bench(root: str | None = None, *, repeats: int = 10, json_out: str | None = None,
                   markdown_out: str | None = None, config=None, synthetic: bool = True,
                   limit: int | None = None) -> int:
     """Benchmark the engines against OpenCV on a folder of scenes (and the paper's rig)."""
@@ -154,7 +154,7 @@ def command_bench(root: str | None = None, *, repeats: int = 7, json_out: str | 
 
     rows, summary = run_bench(scenes, repeats=repeats, config=config, progress=progress)
     header = (f"quorumstereo bench, {datetime.date.today().isoformat()}, {machine_description()}, "
-              f"single-threaded, median of {repeats} interleaved runs")
+              f"single-threaded, median of {repeats} interleaved runs in the orders of a Williams design")
     print(format_markdown(rows, summary, header=header))
     write_outputs(rows, summary, json_path=json_out, markdown_path=markdown_out, header=header)
     return EXIT_OK
@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("bench", help="benchmark the engines against OpenCV StereoBM and StereoSGBM")
     p.add_argument("root", nargs="?", help="folder of Middlebury-style scenes (default ../shared/data/middlebury)")
-    p.add_argument("--repeats", type=_positive_int, default=7)
+    p.add_argument("--repeats", type=_positive_int, default=10, help="timing rounds (10: a complete Williams design of the five methods)")
     p.add_argument("--json", dest="json_out", metavar="PATH")
     p.add_argument("--markdown", dest="markdown_out", metavar="PATH")
     p.add_argument("--no-synthetic", action="store_true", help="skip the rendered 800x600 scene of the paper's rig")

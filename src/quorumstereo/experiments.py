@@ -23,7 +23,8 @@ Methods (``engine`` names)
 
 Every method is timed from the colour pair to its obstacles (grey conversion, matching,
 triangulation, grouping), single-threaded (``cv2.setNumThreads(1)``), after one warm-up run,
-as the median of ``repeats`` runs interleaved across methods; StereoBM is always timed on each
+as the median of ``repeats`` runs interleaved across methods, their order rotating round by
+round (:func:`quorumstereo.bench.rotation`); StereoBM is always timed on each
 scene, so every method has its ratio ``BM time / time`` (above 1: faster than StereoBM).
 
 Scenes
@@ -771,6 +772,7 @@ def _score_method(res, scene, rig, truths, labels, opts: _EvalOptions) -> dict:
 
 def _eval_scene(path: str, index: int, opts: _EvalOptions) -> dict:
     """Worker: load one scene, run every method, score it; returns a JSON-ready record."""
+    from .bench import rotation
     from .datasets import load_scene
 
     name = Path(path).name
@@ -783,8 +785,8 @@ def _eval_scene(path: str, index: int, opts: _EvalOptions) -> dict:
         runners, info = _runners(scene, rig, cfg, opts, seed, timed)
         results = {m: runners[m]() for m in timed}  # warm-up runs: the results scored
         times = {m: [] for m in timed}
-        for _ in range(opts.repeats):
-            for m in timed:
+        for k in range(opts.repeats):
+            for m in rotation(timed, k):
                 t0 = time.perf_counter()
                 runners[m]()
                 times[m].append(1e3 * (time.perf_counter() - t0))
