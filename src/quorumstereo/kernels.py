@@ -309,7 +309,7 @@ def _sobel_texture(img, u, v):
     return s / 9.0
 
 
-@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
+@njit(cache=True, nogil=True, _nrt=False)
 def _plane_score(L, R, u, v, dv, d_c, slope, r, mode):
     """Similarity of the left window at ``(u, v)`` with a right window sheared along a plane.
 
