@@ -3,7 +3,7 @@
     .venv/bin/python tools/output_hash.py
 
 Runs ``locate`` (both engines, three seeds) on the shipped Middlebury pair and on the rendered
-benchmark scene of the paper's rig, and ``Locator.update`` on a rendered stream (approach,
+benchmark scene of the paper's rig, and ``Locator.update`` on a rendered stream of that rig (robot mode: approach,
 seed 2, 20 frames), and prints one SHA-1 of every point array. Clear numba's cache first
 (``make clean-cache``) when a kernel file changed: a cached caller keeps the old kernels.
 """
