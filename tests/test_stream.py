@@ -150,3 +150,40 @@ def test_entry_immigrants_sense_next_to_the_border():
         z_true = pair.depth_m[vi, ui]
         np.testing.assert_array_less(np.abs(res.points[box, 2] - z_true) / z_true, 0.05)
         assert any(o.nearest_distance < z + depth + 0.05 for o in res.obstacles)
+
+
+def slow_carry_over(pts, fit_all, group_all, climb, rig, n_max):
+    """The obvious numpy version of :func:`quorumstereo.colony.carry_over_seeds`."""
+    ahead = pts[:, 2] > 1e-6
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv, d = rig.project(pts[ahead])
+    d = d + climb[ahead]
+    keep = rig.in_view(uv) & np.isfinite(d)
+    fit, group = fit_all[ahead][keep], group_all[ahead][keep]
+    by_fit = np.argsort(-fit, kind="stable")
+    rank = np.empty(by_fit.size, np.int64)
+    count = {}
+    for a, i in enumerate(by_fit):  # rank within its obstacle, fittest first
+        rank[a] = count.get(group[i], 0)
+        count[group[i]] = rank[a] + 1
+    sel = by_fit[np.argsort(rank, kind="stable")][:n_max]
+    return np.column_stack([uv[keep][sel], d[keep][sel]])
+
+
+def test_carry_over_matches_the_obvious_version():
+    from quorumstereo.colony import carry_over_seeds
+
+    rig = qs.StereoRig.seed()
+    rng = np.random.default_rng(4)
+    for trial in range(40):
+        n = int(rng.integers(0, 300))
+        pts = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-0.6, 1.5, n), rng.uniform(-0.5, 4, n)])
+        pts[rng.random(n) < 0.05] = np.nan
+        fit = np.round(rng.random(n), 1)  # ties
+        group = rng.integers(-1, 5, n)
+        climb = rng.normal(0, 2, n)
+        n_max = int(rng.integers(0, 250))
+        want = slow_carry_over(pts, fit, group, climb, rig, n_max)
+        got = carry_over_seeds(pts, fit, group, climb, rig, n_max)
+        assert got.shape == want.shape
+        np.testing.assert_array_equal(got, want)

@@ -1104,6 +1104,80 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, p, idx, uv, disp, fit, pts, c
     return n
 
 
+@njit(cache=True, nogil=True)
+def _carry_over(pts, fitness, obstacle, climb, fx, fy, cx0, cy0, half_b, fxb, doffs, width, height, n_max):
+    """Where the last frame's points start the next frame: ``(u, v, d)`` rows (see
+    :func:`carry_over_seeds`)."""
+    n = pts.shape[0]
+    kept = np.empty(n, np.int64)
+    u = np.empty(n)
+    v = np.empty(n)
+    d = np.empty(n)
+    nk = 0
+    g_max = -1
+    for i in range(n):
+        z = pts[i, 2]
+        if not z > 1e-6:
+            continue
+        ui = fx * (pts[i, 0] + half_b) / z + cx0
+        vi = cy0 - fy * pts[i, 1] / z
+        # constant velocity along the ray: a point that moved in disparity last frame is
+        # expected to move as much again
+        di = (fxb / z - doffs) + climb[i]
+        if not (ui >= 0.0 and ui <= width - 1 and vi >= 0.0 and vi <= height - 1 and np.isfinite(di)):
+            continue
+        kept[nk] = i
+        u[nk] = ui
+        v[nk] = vi
+        d[nk] = di
+        g_max = max(g_max, obstacle[i])
+        nk += 1
+    neg_fit = np.empty(nk)
+    for k in range(nk):
+        neg_fit[k] = -fitness[kept[k]]
+    by_fit = np.argsort(neg_fit, kind="mergesort")  # fittest first, stable
+    # each point's rank among the points of its obstacle, fittest first (-1: no obstacle)
+    seen = np.zeros(g_max + 2, np.int64)
+    rank = np.empty(nk, np.int64)
+    r_max = -1
+    for a in range(nk):
+        g = obstacle[kept[by_fit[a]]] + 1
+        rank[a] = seen[g]
+        seen[g] += 1
+        r_max = max(r_max, rank[a])
+    # round robin: every obstacle's fittest, then every obstacle's second, ... (stable)
+    m = min(n_max, nk)
+    out = np.empty((m, 3))
+    k = 0
+    for r in range(r_max + 1):
+        for a in range(nk):
+            if k >= m:
+                break
+            if rank[a] == r:
+                j = by_fit[a]
+                out[k, 0] = u[j]
+                out[k, 1] = v[j]
+                out[k, 2] = d[j]
+                k += 1
+    return out
+
+
+def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int) -> np.ndarray:
+    """Where the bacteria of the last frame start the next one: ``(K, 3)`` ``(u, v, d)``.
+
+    The last frame's reported points (``(N, 3)`` in the rig frame of the new frame), projected
+    into the left image, their disparity moved on by the last frame's climb ``climb_px``
+    (constant velocity along the ray); those in view are shared out among the obstacles
+    (``obstacle`` ids, ``-1`` none), fittest first within each, round robin, so a large
+    obstacle cannot crowd out the few points just found on a new one; at most ``n_max``.
+    """
+    pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
+    return _carry_over(pts, np.ascontiguousarray(fitness, dtype=np.float64),
+                       np.ascontiguousarray(obstacle, dtype=np.int64), np.ascontiguousarray(climb_px, dtype=np.float64),
+                       float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0), float(0.5 * rig.baseline_m),
+                       float(rig.focal_baseline), float(rig.doffs), float(rig.width), float(rig.height), int(n_max))
+
+
 def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
     """``(uv, disparity, fitness, points_in_rig, climb)`` of the reported bacteria of the last run."""
     m = buffers.agents

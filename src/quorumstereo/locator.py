@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from .colony import EngineBuffers, EngineParams, gather_reported, run_colony, run_scan, stats_dict
+from .colony import EngineBuffers, EngineParams, carry_over_seeds, gather_reported, run_colony, run_scan, stats_dict
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .obstacles import group_obstacles
@@ -214,35 +214,8 @@ class Locator:
             if T_world_rig is not None and self._prev_pose is not None:
                 T = np.linalg.inv(np.asarray(T_world_rig, dtype=np.float64)) @ self._prev_pose
                 pts = pts @ T[:3, :3].T + T[:3, 3]
-            ahead = pts[:, 2] > 1e-6
-            uv, d = self.rig.project(pts[ahead])
-            # constant velocity along the ray: a point that moved in disparity last frame is
-            # expected to move as much again
-            d = d + self._prev_dd[ahead]
-            keep = self.rig.in_view(uv) & np.isfinite(d)
-            fit = self._prev_fitness[ahead][keep]
-            group = self._prev_obstacle[ahead][keep]
-            # the places kept are shared out among the obstacles, fittest first within each
-            # (round robin): a large obstacle cannot crowd out the few points just found on a
-            # new one, which are less fit than its own
-            by_fit = np.argsort(-fit, kind="stable")
-            g = group[by_fit]
-            rank = np.empty(g.size, np.int64)
-            if g.size:
-                o = np.argsort(g, kind="stable")
-                gs = g[o]
-                new_group = np.empty(gs.size, bool)
-                new_group[0] = True
-                np.not_equal(gs[1:], gs[:-1], out=new_group[1:])
-                # rank within its group: position minus the position where the group starts
-                first = np.maximum.accumulate(np.where(new_group, np.arange(gs.size), 0))
-                rank[o] = np.arange(gs.size) - first
-            order = by_fit[np.argsort(rank, kind="stable")]
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
-            sel = order[:n_max]
-            seeds = np.empty((sel.size, 3))
-            seeds[:, :2] = uv[keep][sel]
-            seeds[:, 2] = d[keep][sel]
+            seeds = carry_over_seeds(pts, self._prev_fitness, self._prev_obstacle, self._prev_dd, self.rig, n_max)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
