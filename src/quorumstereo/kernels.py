@@ -21,10 +21,11 @@ from the caller and allocate nothing, so they are compiled without numba's refer
 (``_nrt=False``): with it, every array argument, tuple item and view took and dropped a
 reference, two atomic operations that are each a full memory barrier, and on Motorcycle those
 were 30% of the run time of ``locate`` (perf, 2026-12-13). A kernel compiled so cannot allocate
-an array; one that must (the gathering of results) keeps the default. The window sums may be
-fused into multiply-adds (``fastmath={"contract"}``, 15-30% faster): every product and partial
-sum is an integer, exact in float32 below 2**24 and in float64, so a fused and an unfused sum
-are the same number and the scores do not change.
+an array; one that must (the gathering of results) keeps the default. In the similarity
+kernels (:func:`_ray_scores`, :func:`_ray5`) the window sums may be fused into multiply-adds
+(``fastmath={"contract"}``, 15-30% faster): every product and partial sum there is an integer,
+exact in float32 below 2**24 and in float64, so a fused and an unfused sum are the same number
+and the scores do not change (``test_zncc_kernel_is_exact``).
 
 Scores outside either view are :data:`LOWEST` (the paper: "a bacterium that does not appear
 in any of the projections obtains the lowest position value").
