@@ -59,7 +59,7 @@ def test_run_writes_json_lines_video_and_ply(tmp_path, capsys):
         assert d["pose"] is None and "map" not in d
         assert {"locate", "track", "total", "latency"} <= set(d["timing_ms"])
     ids = [[o["id"] for o in d["obstacles"]] for d in lines]
-    assert ids[0] == [] and all(i == [0] for i in ids[1:])  # confirmed at the second frame, one id
+    assert all(i == [0] for i in ids)  # a strong first sight: confirmed at the first frame, one id
     ob = lines[-1]["obstacles"][0]
     assert ob["state"] == "confirmed" and 2.3 < ob["nearest_distance"] < 2.7 and ob["frame"] == "rig"
     err = capsys.readouterr().err

@@ -43,7 +43,7 @@ def fake_result(points, rig=RIG):
 
 def test_ids_persist_and_velocity_is_estimated():
     rng = np.random.default_rng(0)
-    trk = ObstacleTracker()
+    trk = ObstacleTracker(TrackerConfig(confirm_points=None))  # two hits confirm, whatever the size
     v = np.array([0.3, -0.5])  # m/s: towards the robot and to the right
     for k in range(40):
         t = k * DT_NS * 1e-9
@@ -109,8 +109,21 @@ def test_a_one_frame_blob_is_never_reported():
         if k == 4:
             pts.append(box_points(rng, (-0.9, 1.2), n=6))  # a spurious blob, one frame only
         tracks = trk.update(fake_result(np.vstack(pts)), k * DT_NS)
-        assert [t.id for t in tracks] == ([0] if k else [])
+        # the box's 40 points confirm it at first sight; the blob's 6 never confirm it alone
+        assert [t.id for t in tracks] == [0]
     assert trk.ids_issued == 1
+
+
+def test_a_strong_first_sight_confirms_at_once():
+    rng = np.random.default_rng(11)
+    for n, cfg, first in [(40, TrackerConfig(), [0]), (10, TrackerConfig(), []),
+                          (40, TrackerConfig(confirm_points=None), []), (10, TrackerConfig(confirm_points=8), [0])]:
+        trk = ObstacleTracker(cfg)
+        ids = [[t.id for t in trk.update(fake_result(box_points(rng, (0.2, 1.5), n=n)), k * DT_NS)]
+               for k in range(3)]
+        assert ids == [first, [0], [0]], (n, cfg.confirm_points)
+    with pytest.raises(ValueError, match="confirm_points must be a positive integer or None"):
+        TrackerConfig(confirm_points=0)
 
 
 def test_fragments_of_one_obstacle_make_one_track():
@@ -188,7 +201,7 @@ def _truth(k, z, visible=True, oid=0):
 
 def test_score_tracking_by_construction():
     rng = np.random.default_rng(7)
-    trk = ObstacleTracker()
+    trk = ObstacleTracker(TrackerConfig(confirm_points=None))  # two hits confirm
     frames = []
     for k in range(30):
         z = 1.8 - 0.5 * k * DT_NS * 1e-9

@@ -14,7 +14,9 @@ keeps a track per physical obstacle:
   measurement whose footprint touches the one a track took (a fragment of the same obstacle)
   is folded into it;
 * **hysteresis**: a new measurement starts a *tentative* track (``id = -1``), *confirmed* (and
-  given the next id) after ``confirm_hits`` hits; a confirmed track that misses a frame is
+  given the next id) after ``confirm_hits`` hits, or at once by a hit of ``confirm_points``
+  points or more (16: an obstacle seen large at first sight; the largest phantom obstacle on
+  the dev scene sets, seeds 97-99, had 9 points); a confirmed track that misses a frame is
   *lost* (still reported, coasting on its prediction) and is deleted after more than
   ``max_misses`` consecutive misses; a tentative one after ``tentative_max_misses``;
 * **cut by a side border**: what a side border of the stereo view leaves of an obstacle is a
@@ -89,6 +91,9 @@ class TrackerConfig:
     ----------
     confirm_hits : int
         Hits that confirm a tentative track.
+    confirm_points : int or None
+        A hit with at least this many points confirms a tentative track at once: strong
+        evidence needs no second frame (``None``: only ``confirm_hits`` confirm).
     max_misses : int
         A confirmed track is deleted after more than this many consecutive missed frames
         in which it was predicted in the stereo view (reported as ``lost`` meanwhile).
@@ -142,6 +147,7 @@ class TrackerConfig:
     """
 
     confirm_hits: int = 2
+    confirm_points: int | None = 16
     max_misses: int = 6
     max_misses_out_of_view: int = 30
     in_view_share: float = 0.5
@@ -166,6 +172,9 @@ class TrackerConfig:
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 1:
                 raise ValueError(f"{n} must be a positive integer; got {v!r}")
+        if self.confirm_points is not None and (isinstance(self.confirm_points, bool)
+                                                or not isinstance(self.confirm_points, int) or self.confirm_points < 1):
+            raise ValueError(f"confirm_points must be a positive integer or None; got {self.confirm_points!r}")
         for n in ("max_misses", "max_misses_out_of_view", "tentative_max_misses"):
             v = getattr(self, n)
             if isinstance(v, bool) or not isinstance(v, int) or v < 0:
@@ -539,6 +548,11 @@ class ObstacleTracker:
         """Every live track of the last frame, tentative ones included."""
         return list(self._all)
 
+    @staticmethod
+    def _strong(m: _Measurement, cfg: TrackerConfig) -> bool:
+        """Whether measurement ``m`` alone confirms a track (``confirm_points``)."""
+        return cfg.confirm_points is not None and m.points.shape[0] >= cfg.confirm_points
+
     def _meas_cov(self, m: _Measurement, T: np.ndarray | None) -> np.ndarray:
         z = max(float(m.front_rig[2]), 0.2)
         s_z = self.config.meas_sigma_m * z * z + 0.01
@@ -721,7 +735,7 @@ class ObstacleTracker:
                 tr.misses_in_view += tr.in_view
             tr.t_ns = t_ns
             tr.age += 1
-            if not tr.confirmed and tr.hits >= cfg.confirm_hits:
+            if not tr.confirmed and (tr.hits >= cfg.confirm_hits or (tr.seen and self._strong(m, cfg))):
                 tr.confirmed = True
                 tr.id = self._next_id
                 self._next_id += 1
@@ -738,7 +752,7 @@ class ObstacleTracker:
             tr = _TrackState(self._next_uid, m, self._meas_cov(m, T_f), t_ns, cfg)
             self._next_uid += 1
             tr.seen = True
-            if cfg.confirm_hits <= 1:
+            if cfg.confirm_hits <= 1 or self._strong(m, cfg):
                 tr.confirmed = True
                 tr.id = self._next_id
                 self._next_id += 1
