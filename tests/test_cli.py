@@ -146,13 +146,13 @@ def test_bench_timing_order_is_a_williams_design(n):
     """Over a full cycle every method follows every other one equally often."""
     from collections import Counter
 
-    from quorumstereo.bench import rotation
+    from quorumstereo.bench import timing_order
 
     methods = [f"m{i}" for i in range(n)]
     cycle = n if n % 2 == 0 else 2 * n
-    rows = [rotation(methods, k) for k in range(cycle)]
+    rows = [timing_order(methods, k) for k in range(cycle)]
     assert all(sorted(r) == methods for r in rows)
-    assert rotation(methods, cycle) == rows[0]
+    assert timing_order(methods, cycle) == rows[0]
     pairs = Counter((r[i], r[i + 1]) for r in rows for i in range(n - 1))
     if n > 1:
         assert len(pairs) == n * (n - 1) and len(set(pairs.values())) == 1

@@ -65,7 +65,7 @@ def _bm_disparities(rig) -> int:
     return int(max(16, math.ceil(hi / 16.0) * 16))
 
 
-def rotation(methods, k: int) -> list:
+def timing_order(methods, k: int) -> list:
     """The methods in the order of timing round ``k``: row ``k`` of a Williams design.
 
     A method timed right after a heavy one runs slower (measured on Motorcycle: ``locate``
@@ -149,7 +149,7 @@ def bench_scene(scene: Scene, *, repeats: int = 10, config: LocatorConfig | None
     times = {m: [] for m in methods}
     last = {}
     for k in range(repeats):
-        for m in rotation(methods, k):
+        for m in timing_order(methods, k):
             t = time.perf_counter()
             last[m] = runners[m]()
             times[m].append(time.perf_counter() - t)

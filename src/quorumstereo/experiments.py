@@ -24,7 +24,7 @@ Methods (``engine`` names)
 Every method is timed from the colour pair to its obstacles (grey conversion, matching,
 triangulation, grouping), single-threaded (``cv2.setNumThreads(1)``), after one warm-up run,
 as the median of ``repeats`` runs interleaved across methods, their order rotating round by
-round (:func:`quorumstereo.bench.rotation`); StereoBM is always timed on each
+round (:func:`quorumstereo.bench.timing_order`); StereoBM is always timed on each
 scene, so every method has its ratio ``BM time / time`` (above 1: faster than StereoBM).
 
 Scenes
@@ -772,7 +772,7 @@ def _score_method(res, scene, rig, truths, labels, opts: _EvalOptions) -> dict:
 
 def _eval_scene(path: str, index: int, opts: _EvalOptions) -> dict:
     """Worker: load one scene, run every method, score it; returns a JSON-ready record."""
-    from .bench import rotation
+    from .bench import timing_order
     from .datasets import load_scene
 
     name = Path(path).name
@@ -786,7 +786,7 @@ def _eval_scene(path: str, index: int, opts: _EvalOptions) -> dict:
         results = {m: runners[m]() for m in timed}  # warm-up runs: the results scored
         times = {m: [] for m in timed}
         for k in range(opts.repeats):
-            for m in rotation(timed, k):
+            for m in timing_order(timed, k):
                 t0 = time.perf_counter()
                 runners[m]()
                 times[m].append(1e3 * (time.perf_counter() - t0))
