@@ -23,8 +23,8 @@ Methods (``engine`` names)
 
 Every method is timed from the colour pair to its obstacles (grey conversion, matching,
 triangulation, grouping), single-threaded (``cv2.setNumThreads(1)``), after one warm-up run,
-as the median of ``repeats`` runs interleaved across methods, their order rotating round by
-round (:func:`quorumstereo.bench.timing_order`); StereoBM is always timed on each
+as the median of ``repeats`` runs interleaved across methods, their order changing round by
+round (a Williams design, :func:`quorumstereo.bench.timing_order`); StereoBM is always timed on each
 scene, so every method has its ratio ``BM time / time`` (above 1: faster than StereoBM).
 
 Scenes
