@@ -225,13 +225,6 @@ def _finish_score(mode, N, sL, sL2, varL, r1, r2, lr):
     return 1.0 / (1.0 + ssd / (ssd_sigma * ssd_sigma))
 
 
-@njit(cache=True, nogil=True, _nrt=False)
-def _score_at(L, R, u, v, dv, d, r, mode, tmp, acc):
-    """Similarity at a single integer disparity ``d``."""
-    _ray_scores(L, R, u, v, dv, d, d, r, mode, tmp, acc)
-    return tmp[0]
-
-
 @njit(cache=True, nogil=True, inline="always")
 def _best_peak(scores, n):
     """Index of the best of ``scores[:n]`` (the first of equals) and its score."""
@@ -247,12 +240,7 @@ def _best_peak(scores, n):
 @njit(cache=True, nogil=True, _nrt=False)
 def _best_two_peaks(scores, n, excl):
     """Index of the best score and the best score further than ``excl`` from it."""
-    best = -1
-    bs = -1e300
-    for k in range(n):
-        if scores[k] > bs:
-            bs = scores[k]
-            best = k
+    best, bs = _best_peak(scores, n)
     # the best further than ``excl`` from it: two plain ranges, no test per element
     second = -1e300
     for k in range(0, min(best - excl, n)):

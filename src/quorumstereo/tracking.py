@@ -719,6 +719,7 @@ class ObstacleTracker:
                     if nis > _NIS_MAX:
                         Rm = Rm * (nis / _NIS_MAX)
                 tr.kf.update(xp, Pp, m.front_f[[0, 2]], Rm)
+                strong_hit = self._strong(m, cfg)
                 tr.y = 0.7 * tr.y + 0.3 * float(m.front_f[1])
                 tr._store(m)
                 tr.hits += 1
@@ -729,13 +730,14 @@ class ObstacleTracker:
                 tr.in_view = True
             else:
                 tr.kf.x, tr.kf.P = xp, Pp
+                strong_hit = False
                 tr.misses += 1
                 tr.seen = False
                 tr.in_view = self._predicted_in_view(tr, xp, T_f, result)
                 tr.misses_in_view += tr.in_view
             tr.t_ns = t_ns
             tr.age += 1
-            if not tr.confirmed and (tr.hits >= cfg.confirm_hits or (tr.seen and self._strong(m, cfg))):
+            if not tr.confirmed and (tr.hits >= cfg.confirm_hits or strong_hit):
                 tr.confirmed = True
                 tr.id = self._next_id
                 self._next_id += 1
