@@ -100,7 +100,12 @@ class LocatorConfig:
         reaches; those sense on level 1, and their final checks step down to the levels whose
         windows fit.
     entry_strip_px : int
-        Width of those strips, pixels.
+        Width of those strips, pixels, beyond the colony's border margin (18 px on the paper's
+        rig). Narrow, so that the entry immigrants crowd where an obstacle is in its first
+        frames: a box crossing the view at 1.5 m shows 8, 14, 20, 26 px of itself in its first
+        four frames. On rendered crossing sequences (dev seeds 2-9) the frames until the box's
+        track is confirmed were at most 4 (median 2) with 48 px, at most 2 with 32, all 1 with
+        24 and at most 2 with 16.
     refine_radius_px : int
         Half-length of the chemotaxis scan along the ray at finer levels, pixels of that level.
     tumble_tries : int
@@ -198,7 +203,7 @@ class LocatorConfig:
     quorum_bonus: float = 0.25
     immigration: float = 0.3
     entry_immigration: float = 0.2
-    entry_strip_px: int = 48
+    entry_strip_px: int = 24
     refine_radius_px: int = 2
     tumble_tries: int = 8
     stop_fraction: float = 0.05
