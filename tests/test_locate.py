@@ -1,6 +1,8 @@
 """The locator on rendered pairs whose every depth is known."""
 
 import dataclasses
+
+import cv2
 import numpy as np
 import pytest
 
@@ -199,8 +201,10 @@ def test_vertical_offset_is_measured_and_tolerated(rig, box12):
 def test_floor_pixels_are_not_where_bacteria_start(rig, box12):
     # in robot mode a random pixel that matches at the floor's own disparity is skipped: fewer
     # bacteria land on the floor and tumble, for the same points on what is an obstacle
-    off = [qs.locate(box12.left, box12.right, rig, seed=s, floor_skip_similarity=None) for s in range(3)]
-    on = [qs.locate(box12.left, box12.right, rig, seed=s) for s in range(3)]
+    # (full-resolution bases only: with coarse ones the back wall's 5 m texture tiles become
+    # matchable too and share the bacteria with the box, see test_coarse_texture_is_matched_on_a_coarser_level)
+    off = [qs.locate(box12.left, box12.right, rig, seed=s, floor_skip_similarity=None, base_levels=0) for s in range(3)]
+    on = [qs.locate(box12.left, box12.right, rig, seed=s, base_levels=0) for s in range(3)]
     assert sum(r.stats["tumbles"] for r in on) < 0.9 * sum(r.stats["tumbles"] for r in off)
     assert sum(len(r) for r in on) >= sum(len(r) for r in off)
     for r in on:
@@ -350,3 +354,58 @@ def test_left_right_check_rejects_a_repeat_whose_match_is_out_of_view(tmp_path):
         vi = np.round(res.uv[:, 1]).astype(int)
         rel = np.abs(res.points[:, 2] - depth[vi, ui]) / depth[vi, ui]
         assert np.sum(rel > 0.05) == 0, f"seed {seed}"
+
+
+def test_base_level_is_the_finest_textured_level(rig):
+    # the compiled choice of a point's base level against the obvious loop over the pyramid
+    from quorumstereo.colony import _base_level
+    from quorumstereo.kernels import sobel_texture
+    from quorumstereo.locator import _engine_params, search_volume
+    from quorumstereo.preprocess import build_pyramid
+
+    pair = render_pair(box_scene(rig, box_z_m=1.2, box_x_m=0.1, wall_z_m=2.8), rig, preset="night", seed=4)
+    grey = pair.left if pair.left.ndim == 2 else pair.left.mean(axis=2).astype(np.uint8)
+    pyr = tuple(build_pyramid(grey, 3))
+    cfg = LocatorConfig(base_levels=2)
+    p = _engine_params(rig, cfg, search_volume(rig, cfg))
+    assert p.base_max == 2
+    rng = np.random.default_rng(0)
+    levels_seen = set()
+    for u, v in rng.uniform((20, 20), (rig.width - 21, rig.height - 21), size=(400, 2)):
+        g = [sobel_texture(pyr[k], int(round((u + 0.5) / 2**k - 0.5)), int(round((v + 0.5) / 2**k - 0.5)))
+             for k in range(3)]
+        want = next((k for k in range(3) if g[k] >= cfg.texture_min), None)
+        lev, tex = _base_level(pyr, u, v, 0, p)
+        if want is None:
+            assert (lev, tex) == (0, pytest.approx(g[0]))
+        else:
+            assert (lev, tex) == (want, pytest.approx(g[want]))
+        levels_seen.add(lev)
+    assert levels_seen == {0, 1, 2}
+    p0 = p._replace(base_max=0)
+    assert all(_base_level(pyr, u, v, 0, p0)[0] == 0 for u, v in rng.uniform(20, 500, size=(50, 2)))
+
+
+def test_coarse_texture_is_matched_on_a_coarser_level(rig, box12):
+    # box12's back wall at 2.8 m carries 5 m texture tiles: at full resolution most of it is too
+    # smooth for the texture gate, a level or two coarser it is not. With coarse base levels the
+    # colony finds it, at the accuracy the docs claim for every point
+    from quorumstereo.kernels import sobel_texture
+
+    grey = box12.left if box12.left.ndim == 2 else cv2.cvtColor(box12.left, cv2.COLOR_BGR2GRAY)
+    runs = {b: [qs.locate(box12.left, box12.right, rig, seed=s, base_levels=b) for s in range(3)] for b in (0, 2)}
+    smooth = {}  # correct points where the full-resolution texture fails the gate
+    for b, rs in runs.items():
+        n = 0
+        for r in rs:
+            err, label = _depth_errors(r, box12)
+            assert np.mean(err <= 0.05) >= 0.97
+            g0 = np.array([sobel_texture(grey, int(round(u)), int(round(v))) for u, v in r.uv])
+            n += int(np.sum((g0 < r.config["texture_min"]) & (err <= 0.05) & (label >= 2)))
+        smooth[b] = n
+    assert smooth[0] == 0  # the gate at full resolution
+    assert smooth[2] >= 150
+    for r in runs[2]:
+        assert not [o for o in r.obstacles if o.nearest_distance < 1.0]  # nothing before the box
+    with pytest.raises(ValueError, match=r"base_levels must be an integer in \[0, 2\]"):
+        LocatorConfig(base_levels=3)

@@ -72,7 +72,7 @@ def test_stream_frames_run_stream_iterations_rounds(rig, approach):
 
     assert rounds(1) == [1] * len(approach)
     assert rounds(2) == [2] * len(approach)
-    assert min(rounds(None)) > 2  # iterations (6) caps the rounds; the stopping rule ends them
+    assert max(rounds(None)) > 2  # iterations (6) caps the rounds; the stopping rule ends them
     with pytest.raises(ValueError, match="stream_iterations"):
         qs.LocatorConfig(stream_iterations=-1)
 

@@ -77,7 +77,7 @@ EngineParams = namedtuple("EngineParams", [
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
-    "p_entry", "entry_strip", "receptor_half_u",
+    "p_entry", "entry_strip", "receptor_half_u", "base_max",
 ])
 
 # Indices into the stats vector.
@@ -129,6 +129,30 @@ def _to_level(x, s):
 @njit(cache=True, nogil=True, inline="always")
 def _weight(g, g0):
     return g / (g + g0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _base_level(P, u, v, dv, p):
+    """``(level, texture)``: the finest pyramid level, up to ``p.base_max``, whose Sobel texture
+    at full-resolution pixel ``(u, v + dv)`` of pyramid ``P`` passes the gate, and that texture;
+    ``(0, level-0 texture)`` when none does.
+
+    A surface whose texture is coarse for the pixel grid (a wall or a box face near the
+    cameras, where one texture blob covers tens of pixels; a weakly textured one, whose
+    detail drowns in the sensor noise) shows little gradient at full resolution but a clear
+    one a level or two coarser: a bacterium there senses, climbs and is tested on that level.
+    """
+    g0 = _sobel_texture(P[0], int(round(u)), int(round(v)) + dv)
+    if g0 >= p.texture_min or p.base_max <= 0:
+        return 0, g0
+    for lev in range(1, p.base_max + 1):
+        s = 1 << lev
+        uk = int(round(_to_level(u, s)))
+        vk = int(round(_to_level(v + dv, s)))
+        g = _sobel_texture(P[lev], uk, vk)
+        if g >= p.texture_min:
+            return lev, g
+    return 0, g0
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -278,19 +302,27 @@ def _edge_margin(p):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _confidence(Lp, Rp, u0, v0, d0, s1, p):
+def _confidence(Lp, Rp, u0, v0, d0, s1, p, b=0):
     """Confidence of a point, equation (4): its similarity ``s1`` times the Sobel weights of
-    both projections; returns ``(confidence, texture of the left projection)``."""
-    u = int(round(u0))
-    v = int(round(v0))
-    gl = _sobel_texture(Lp[0], u, v)
-    gr = _sobel_texture(Rp[0], int(round(u0 - d0)), v + p.dv)
+    both projections on its base level ``b``; returns ``(confidence, texture of the left
+    projection)``."""
+    if b == 0:
+        v = int(round(v0))
+        gl = _sobel_texture(Lp[0], int(round(u0)), v)
+        gr = _sobel_texture(Rp[0], int(round(u0 - d0)), v + p.dv)
+    else:
+        s = 1 << b
+        gl = _sobel_texture(Lp[b], int(round(_to_level(u0, s))), int(round(_to_level(v0, s))))
+        gr = _sobel_texture(Rp[b], int(round(_to_level(u0 - d0, s))), int(round(_to_level(v0 + p.dv, s))))
     return max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale)), gl
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
+def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     """Final tests of a point; returns ``(accepted, confidence)``.
+
+    ``b``: the point's base level (:func:`_base_level`): ``s1`` is its similarity there, the
+    texture gate and the confidence are taken there, and no test runs on a finer level.
 
     ``local``: only the tests near ``d0`` (similarity, texture, the fine left-right test, the
     receptors), for a bacterium carried over from a frame where its surface passed the
@@ -313,10 +345,21 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     (Motorcycle: 31077 -> 28089 window evaluations a frame, same points).
     The fine left-right and receptor tests run on pyramid level ``p.check_level``.
     """
-    conf, gl = _confidence(Lp, Rp, u0, v0, d0, s1, p)
+    conf, gl = _confidence(Lp, Rp, u0, v0, d0, s1, p, b)
     if s1 < p.min_similarity or gl < p.texture_min:
         return False, conf
-    lev = p.check_level
+    if b > 0:
+        # the full-resolution window, faint as its texture is, must match at this disparity too:
+        # one beside a silhouette on a flat or faint surface matched at the nearer surface's
+        # disparity by the silhouette in its coarse window does not
+        c0 = int(round(d0))
+        n0 = _lvl_scores(Lp, Rp, 0, False, int(round(u0)), int(round(v0)), p.dv, c0 - 1, c0 + 1, p.r_fine,
+                         p.mode, scratch, acc)
+        stats[ST_EVALS] += n0
+        _, s0 = _best_peak(scratch, n0)
+        if s0 < p.min_similarity:
+            return False, conf
+    lev = max(p.check_level, b)
     sc = 1 << lev
     r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
     uk = int(round(_to_level(u0, sc)))
@@ -327,7 +370,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     urk = int(round(uk - dk))
     tol = (p.lr_tol + 0.5) / sc
     W = Lp[0].shape[1]
-    lu = min(p.levels - 1, 2)
+    lu = max(min(p.levels - 1, 2), b)
     if p.p_entry > 0.0:
         # a stream: next to a side border the coarse windows of the left or right pixel do not
         # fit in the image (an obstacle that has just entered); those tests go down a level
@@ -337,6 +380,10 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
     if sb <= LOWEST or abs(-db - dk) > max(tol, 0.75):
         return False, conf
     off = int(round(p.consistency_px / sc))
+    if b > 0 and off > 0:
+        # on a coarse base level the receptors' windows must not overlap the centre's: a
+        # window beside a silhouette holds the silhouette, and so would its receptors
+        off = max(off, r + 1)
     if off > 0:
         # receptors: the disparity must vary like a locally planar surface (a slanted floor
         # passes, a window astride a depth edge does not): opposite receptors' disparities
@@ -344,6 +391,11 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False):
         # crease between two plain faces of a box, a thin pole): it is skipped, but one pair
         # at least must speak; a single flat receptor (the plain side of a silhouette) fails
         floor_s = p.min_similarity - 0.2
+        if b > 0:
+            # a coarse window mixes more of what lies beside it (the floor next to a box's
+            # silhouette, matched at the box's disparity by the silhouette in its window): on a
+            # coarse base level every receptor must match as well as a point must
+            floor_s = p.min_similarity
         wk = Lp[lev].shape[1]
         flat_var = p.flat_std * p.flat_std
         n_pairs = 0
@@ -539,7 +591,7 @@ def _cell(barren, u, v, W, H):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
+def _random_textured_pixel(Lp, Rp, margin, p, out4, tries, barren):
     """A random pixel whose ray crosses the volume and whose texture passes the gate.
 
     A bacterium landing on a uniform region senses its low value at once (the Sobel weight
@@ -549,6 +601,8 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
     sensed a surface beyond the volume (a repellent left by those that found nothing there).
     Writes ``(u, v, d_lo, d_hi)``.
     """
+    L0 = Lp[0]
+    R0 = Rp[0]
     H, W = L0.shape
     got = False
     for attempt in range(tries):
@@ -566,7 +620,7 @@ def _random_textured_pixel(L0, R0, margin, p, out4, tries, barren):
         out4[2] = dlo
         out4[3] = dhi
         got = True
-        if _sobel_texture(L0, int(round(u)), int(round(v))) >= p.texture_min and not _looks_like_floor(L0, R0, u, v, p):
+        if _base_level(Lp, u, v, 0, p)[1] >= p.texture_min and not _looks_like_floor(L0, R0, u, v, p):
             return True
     return got
 
@@ -619,6 +673,8 @@ def _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
         dlo, dhi = _ray_d_range(u, v, p)
         if dhi < dlo:
             continue
+        # full-resolution texture: what has just entered is narrow, and a coarse window
+        # would straddle it
         if _sobel_texture(L0, int(round(u)), int(round(v))) < p.texture_min or _looks_like_floor(L0, R0, u, v, p):
             continue
         out4[0] = u
@@ -640,7 +696,7 @@ def _immigrant_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats, barren):
         if _entry_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats):
             return True
     out4[4] = p.levels
-    return _random_textured_pixel(Lp[0], Rp[0], margin, p, out4, p.tumble_tries, barren)
+    return _random_textured_pixel(Lp, Rp, margin, p, out4, p.tumble_tries, barren)
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -665,7 +721,7 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     d, s1, uniq = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
     bd[i] = d
     bsim[i] = s1
-    g = _sobel_texture(Lp[0], int(round(u)), int(round(v)))
+    g = _base_level(Lp, u, v, 0, p)[1]
     bfit[i] = max(s1, 0.0) * _weight(g, p.texture_scale) if s1 > LOWEST else LOWEST
     inside = d >= dlo - 0.5 * (1 << lev)
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
@@ -723,13 +779,13 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
     dlo, dhi = _ray_d_range(u, v, p)
     if not (dlo - 2.0 <= d <= dhi + 2.0):
         return False
-    g = _sobel_texture(Lp[0], int(round(u)), int(round(v)))
+    b, g = _base_level(Lp, u, v, 0, p)
     if g < p.texture_min:
         return False
     conv = True
     s1 = LOWEST
     d_pred = d
-    for lev in range(min(1, p.levels), -1, -1):
+    for lev in range(max(min(1, p.levels), b), b - 1, -1):
         d, s1, c = _climb(Lp, Rp, lev, u, v, d, p, scratch, acc, stats)
         conv = conv and c
     fit = max(s1, 0.0) * _weight(g, p.texture_scale)
@@ -919,7 +975,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                     nu = bu[kk] + (2.0 * np.random.random() - 1.0) * rad_px
                     nv = bv[kk] + (2.0 * np.random.random() - 1.0) * rad_px
                 if margin <= nu <= W - 1 - margin and margin <= nv <= H - 1 - margin:
-                    g = _sobel_texture(Lp[0], int(round(nu)), int(round(nv)))
+                    g = _base_level(Lp, nu, nv, 0, p)[1]
                     dlo, dhi = _ray_d_range(nu, nv, p)
                     # next to a side border (a stream only) the top level's windows do not fit:
                     # the group's depth is tried, and the ray sensed, on a finer level
@@ -961,8 +1017,10 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         d = bd[i]
         conv = True
         s1 = bsim[i]
-        if bstate[i] != STATE_SEEDED:  # seeded bacteria already climbed at full resolution
-            for lev in range(int(work[i, 9]) - 1, -1, -1):
+        # the finest level with texture here (not finer than the level it sensed its ray on)
+        b = min(_base_level(Lp, bu[i], bv[i], 0, p)[0], int(work[i, 9]))
+        if bstate[i] != STATE_SEEDED:  # seeded bacteria already climbed to their base level
+            for lev in range(int(work[i, 9]) - 1, b - 1, -1):
                 d, s1, c = _climb(Lp, Rp, lev, bu[i], bv[i], d, p, scratch, acc, stats)
                 conv = conv and c
                 if not conv or s1 < p.settle:
@@ -974,17 +1032,17 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             # carried over, and its surface is where the last frame saw it: a point that
             # passed every test then and still matches needs no new left-right and receptor tests
             acc_ok = True
-            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p)
+            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p, b)
             stats[ST_TRACKED] += 1
         elif not ok:
             # lost its match on the way down, or left the volume: no test can save it
             acc_ok = False
-            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p)
+            conf, _ = _confidence(Lp, Rp, bu[i], bv[i], d, s1, p, b)
         else:
             # a carried-over bacterium that climbed a little (its surface moved) needs the
             # local tests only: the whole ray was tested where it came from
             local = bstate[i] == STATE_SEEDED and abs(work[i, 8]) <= p.track_local
-            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local)
+            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local, b)
         bfit[i] = conf
         if ok and acc_ok:
             bstate[i] = STATE_REPORTED
@@ -1012,7 +1070,7 @@ def _scan(L, R, p, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, barren, 
         bu[i] = 0.0
         bv[i] = 0.0
         bd[i] = 0.0
-        if not _random_textured_pixel(L, R, margin, p, tmp4, p.tumble_tries, barren):
+        if not _random_textured_pixel((L,), (R,), margin, p, tmp4, p.tumble_tries, barren):
             continue
         u = tmp4[0]
         v = tmp4[1]

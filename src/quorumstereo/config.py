@@ -44,6 +44,12 @@ class LocatorConfig:
         Texture gate: least mean Sobel norm (grey levels) at a reported projection.
     texture_scale : float
         ``g0`` of the Sobel weight ``g / (g + g0)`` that makes uniform regions score low.
+    base_levels : int
+        Coarsest pyramid level (0 to 2, at most one below the top) on which a point may be
+        sensed, tested and reported when the finer levels show no texture at it (a surface
+        whose texture is coarse for the pixel grid: a face near the cameras, a weakly
+        textured wall): its texture gate, fitness weight, final similarity and tests are taken
+        on the finest level whose Sobel texture passes ``texture_min``. 0: full resolution only.
 
     Colony
     ------
@@ -187,6 +193,7 @@ class LocatorConfig:
     coarse_window: int = 5
     texture_min: float = 24.0
     texture_scale: float = 40.0
+    base_levels: int = 2
     levels: int | None = None
     iterations: int = 4
     stream_iterations: int | None = 2
@@ -241,6 +248,7 @@ class LocatorConfig:
         _int_in("quorum_threshold", self.quorum_threshold, 0, 100_000)
         _int_in("refine_radius_px", self.refine_radius_px, 1, 16)
         _int_in("entry_strip_px", self.entry_strip_px, 1, 4096)
+        _int_in("base_levels", self.base_levels, 0, 2)
         _int_in("tumble_tries", self.tumble_tries, 1, 1000)
         if self.uniqueness_span_px is not None:
             _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
