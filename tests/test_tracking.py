@@ -253,6 +253,20 @@ def test_tracks_an_approaching_box_on_a_rendered_sequence():
     assert last.velocity_world[2] == pytest.approx(-0.5, abs=0.1)
 
 
+def test_a_box_crossing_in_from_the_side_is_confirmed_within_three_frames():
+    """The box enters the stereo view from the left at 1.5-1.9 m (320x240, 30 fps): the entry
+    immigrants crowd the narrow strip where it shows first (with 48 px strips: 4 frames)."""
+    spec = make_sequence("crossing", rig=RIG, frames=30, seed=0)
+    loc, trk = qs.Locator(spec.rig), ObstacleTracker()
+    frames = []
+    for pair, truth in spec.frames():
+        res = loc.update(pair.left, pair.right, truth.t_ns)
+        frames.append((trk.update(res, truth.t_ns), truth))
+    sc = score_tracking(frames, image_size=(RIG.width, RIG.height))
+    assert sc.latency_near_max is not None and sc.latency_near_max <= 3
+    assert sc.id_persistence >= 0.95 and sc.distance_error_median <= 0.02
+
+
 # ---------------------------------------------------------------------- out of view, cut by a border
 def _face_points(rng, x0, x1, z, n=60, floor_y=-0.5):
     """Points on a vertical face ``x0..x1`` at depth ``z`` standing on the floor (world frame)."""
