@@ -375,7 +375,7 @@ def test_base_level_is_the_finest_textured_level(rig):
         g = [sobel_texture(pyr[k], int(round((u + 0.5) / 2**k - 0.5)), int(round((v + 0.5) / 2**k - 0.5)))
              for k in range(3)]
         want = next((k for k in range(3) if g[k] >= cfg.texture_min), None)
-        lev, tex = _base_level(pyr, u, v, 0, p)
+        lev, tex = _base_level(pyr, u, v, p)
         if want is None:
             assert (lev, tex) == (0, pytest.approx(g[0]))
         else:
@@ -383,7 +383,7 @@ def test_base_level_is_the_finest_textured_level(rig):
         levels_seen.add(lev)
     assert levels_seen == {0, 1, 2}
     p0 = p._replace(base_max=0)
-    assert all(_base_level(pyr, u, v, 0, p0)[0] == 0 for u, v in rng.uniform(20, 500, size=(50, 2)))
+    assert all(_base_level(pyr, u, v, p0)[0] == 0 for u, v in rng.uniform(20, 500, size=(50, 2)))
 
 
 def test_coarse_texture_is_matched_on_a_coarser_level(rig, box12):

@@ -236,15 +236,19 @@ def test_score_counts_id_switches():
 
 
 # ---------------------------------------------------------------------- on a rendered sequence
-def test_tracks_an_approaching_box_on_a_rendered_sequence():
-    """The box comes at 0.5 m/s from 2.6 m (paper's rig at 320x240, 30 fps, 30 frames)."""
-    spec = make_sequence("approach", rig=RIG, frames=30)
+def _track_rendered(spec):
+    """Locator and tracker over a rendered sequence: ``(frames, tracker, score)``."""
     loc, trk = qs.Locator(spec.rig), ObstacleTracker()
     frames = []
     for pair, truth in spec.frames():
         res = loc.update(pair.left, pair.right, truth.t_ns)
         frames.append((trk.update(res, truth.t_ns), truth))
-    sc = score_tracking(frames, image_size=(RIG.width, RIG.height))
+    return frames, trk, score_tracking(frames, image_size=(RIG.width, RIG.height))
+
+
+def test_tracks_an_approaching_box_on_a_rendered_sequence():
+    """The box comes at 0.5 m/s from 2.6 m (paper's rig at 320x240, 30 fps, 30 frames)."""
+    frames, trk, sc = _track_rendered(make_sequence("approach", rig=RIG, frames=30))
     assert sc.latency_frames[0] <= 3
     assert sc.id_persistence >= 0.95 and trk.ids_issued == 1
     assert sc.distance_error_median <= 0.02
@@ -256,13 +260,7 @@ def test_tracks_an_approaching_box_on_a_rendered_sequence():
 def test_a_box_crossing_in_from_the_side_is_confirmed_within_three_frames():
     """The box enters the stereo view from the left at 1.5-1.9 m (320x240, 30 fps): the entry
     immigrants crowd the narrow strip where it shows first (with 48 px strips: 4 frames)."""
-    spec = make_sequence("crossing", rig=RIG, frames=30, seed=0)
-    loc, trk = qs.Locator(spec.rig), ObstacleTracker()
-    frames = []
-    for pair, truth in spec.frames():
-        res = loc.update(pair.left, pair.right, truth.t_ns)
-        frames.append((trk.update(res, truth.t_ns), truth))
-    sc = score_tracking(frames, image_size=(RIG.width, RIG.height))
+    _, _, sc = _track_rendered(make_sequence("crossing", rig=RIG, frames=30, seed=0))
     assert sc.latency_near_max is not None and sc.latency_near_max <= 3
     assert sc.id_persistence >= 0.95 and sc.distance_error_median <= 0.02
 

@@ -132,24 +132,22 @@ def _weight(g, g0):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _base_level(P, u, v, dv, p):
+def _base_level(P, u, v, p):
     """``(level, texture)``: the finest pyramid level, up to ``p.base_max``, whose Sobel texture
-    at full-resolution pixel ``(u, v + dv)`` of pyramid ``P`` passes the gate, and that texture;
-    ``(0, level-0 texture)`` when none does.
+    at full-resolution pixel ``(u, v)`` of the left pyramid ``P`` passes the gate, and that
+    texture; ``(0, level-0 texture)`` when none does.
 
     A surface whose texture is coarse for the pixel grid (a wall or a box face near the
     cameras, where one texture blob covers tens of pixels; a weakly textured one, whose
     detail drowns in the sensor noise) shows little gradient at full resolution but a clear
     one a level or two coarser: a bacterium there senses, climbs and is tested on that level.
     """
-    g0 = _sobel_texture(P[0], int(round(u)), int(round(v)) + dv)
+    g0 = _sobel_texture(P[0], int(round(u)), int(round(v)))
     if g0 >= p.texture_min or p.base_max <= 0:
         return 0, g0
     for lev in range(1, p.base_max + 1):
         s = 1 << lev
-        uk = int(round(_to_level(u, s)))
-        vk = int(round(_to_level(v + dv, s)))
-        g = _sobel_texture(P[lev], uk, vk)
+        g = _sobel_texture(P[lev], int(round(_to_level(u, s))), int(round(_to_level(v, s))))
         if g >= p.texture_min:
             return lev, g
     return 0, g0
@@ -306,14 +304,10 @@ def _confidence(Lp, Rp, u0, v0, d0, s1, p, b=0):
     """Confidence of a point, equation (4): its similarity ``s1`` times the Sobel weights of
     both projections on its base level ``b``; returns ``(confidence, texture of the left
     projection)``."""
-    if b == 0:
-        v = int(round(v0))
-        gl = _sobel_texture(Lp[0], int(round(u0)), v)
-        gr = _sobel_texture(Rp[0], int(round(u0 - d0)), v + p.dv)
-    else:
-        s = 1 << b
-        gl = _sobel_texture(Lp[b], int(round(_to_level(u0, s))), int(round(_to_level(v0, s))))
-        gr = _sobel_texture(Rp[b], int(round(_to_level(u0 - d0, s))), int(round(_to_level(v0 + p.dv, s))))
+    s = 1 << b
+    vk = int(round(_to_level(v0, s)))
+    gl = _sobel_texture(Lp[b], int(round(_to_level(u0, s))), vk)
+    gr = _sobel_texture(Rp[b], int(round(_to_level(u0 - d0, s))), vk + int(round(p.dv / s)))
     return max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale)), gl
 
 
@@ -352,11 +346,8 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
         # the full-resolution window, faint as its texture is, must match at this disparity too:
         # one beside a silhouette on a flat or faint surface matched at the nearer surface's
         # disparity by the silhouette in its coarse window does not
-        c0 = int(round(d0))
-        n0 = _lvl_scores(Lp, Rp, 0, False, int(round(u0)), int(round(v0)), p.dv, c0 - 1, c0 + 1, p.r_fine,
-                         p.mode, scratch, acc)
-        stats[ST_EVALS] += n0
-        _, s0 = _best_peak(scratch, n0)
+        _, s0 = _peak_near(Lp, Rp, 0, False, int(round(u0)), int(round(v0)), p.dv, int(round(d0)), 1, p.r_fine,
+                           p, scratch, acc, stats)
         if s0 < p.min_similarity:
             return False, conf
     lev = max(p.check_level, b)
@@ -370,7 +361,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     urk = int(round(uk - dk))
     tol = (p.lr_tol + 0.5) / sc
     W = Lp[0].shape[1]
-    lu = max(min(p.levels - 1, 2), b)
+    lu = min(p.levels - 1, 2)  # never finer than ``b`` (``base_max`` is capped by it)
     if p.p_entry > 0.0:
         # a stream: next to a side border the coarse windows of the left or right pixel do not
         # fit in the image (an obstacle that has just entered); those tests go down a level
@@ -620,7 +611,7 @@ def _random_textured_pixel(Lp, Rp, margin, p, out4, tries, barren):
         out4[2] = dlo
         out4[3] = dhi
         got = True
-        if _base_level(Lp, u, v, 0, p)[1] >= p.texture_min and not _looks_like_floor(L0, R0, u, v, p):
+        if _base_level(Lp, u, v, p)[1] >= p.texture_min and not _looks_like_floor(L0, R0, u, v, p):
             return True
     return got
 
@@ -721,7 +712,7 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     d, s1, uniq = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
     bd[i] = d
     bsim[i] = s1
-    g = _base_level(Lp, u, v, 0, p)[1]
+    g = _base_level(Lp, u, v, p)[1]
     bfit[i] = max(s1, 0.0) * _weight(g, p.texture_scale) if s1 > LOWEST else LOWEST
     inside = d >= dlo - 0.5 * (1 << lev)
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
@@ -779,7 +770,7 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
     dlo, dhi = _ray_d_range(u, v, p)
     if not (dlo - 2.0 <= d <= dhi + 2.0):
         return False
-    b, g = _base_level(Lp, u, v, 0, p)
+    b, g = _base_level(Lp, u, v, p)
     if g < p.texture_min:
         return False
     conv = True
@@ -975,7 +966,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                     nu = bu[kk] + (2.0 * np.random.random() - 1.0) * rad_px
                     nv = bv[kk] + (2.0 * np.random.random() - 1.0) * rad_px
                 if margin <= nu <= W - 1 - margin and margin <= nv <= H - 1 - margin:
-                    g = _base_level(Lp, nu, nv, 0, p)[1]
+                    g = _base_level(Lp, nu, nv, p)[1]
                     dlo, dhi = _ray_d_range(nu, nv, p)
                     # next to a side border (a stream only) the top level's windows do not fit:
                     # the group's depth is tried, and the ray sensed, on a finer level
@@ -1018,7 +1009,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         conv = True
         s1 = bsim[i]
         # the finest level with texture here (not finer than the level it sensed its ray on)
-        b = min(_base_level(Lp, bu[i], bv[i], 0, p)[0], int(work[i, 9]))
+        b = min(_base_level(Lp, bu[i], bv[i], p)[0], int(work[i, 9]))
         if bstate[i] != STATE_SEEDED:  # seeded bacteria already climbed to their base level
             for lev in range(int(work[i, 9]) - 1, b - 1, -1):
                 d, s1, c = _climb(Lp, Rp, lev, bu[i], bv[i], d, p, scratch, acc, stats)
