@@ -99,3 +99,29 @@ def test_validation():
         GridPlanner(cell_m=0.0)
     with pytest.raises(ValueError, match="comfort_m"):
         GridPlanner(clearance_m=0.3, comfort_m=0.2)
+
+
+def segment_clearance(a, b, pts):
+    """Least distance from the points to the segment a-b (the slow, obvious way)."""
+    a, b = np.asarray(a, float), np.asarray(b, float)
+    f = np.linspace(0.0, 1.0, 2001)[:, None]
+    seg = a + f * (b - a)
+    return float(np.hypot(seg[:, None, 0] - pts[None, :, 0], seg[:, None, 1] - pts[None, :, 1]).min())
+
+
+def test_carrot_keeps_the_clearance_from_the_points_themselves():
+    # a 0.56 m gap between two boxes, seen as jittered points off the 5 cm grid's cell centres:
+    # the grid's distances are a few cm off, the carrot's segment must still keep 0.25 m
+    rng = np.random.default_rng(3)
+    for trial in range(20):
+        gx = rng.uniform(-0.3, 0.3)
+        w = 0.56
+        boxes = [line((gx - w / 2 - 0.6, 1.0), (gx - w / 2, 1.0)), line((gx - w / 2, 1.0), (gx - w / 2, 1.5)),
+                 line((gx + w / 2, 1.0), (gx + w / 2 + 0.6, 1.0)), line((gx + w / 2, 1.0), (gx + w / 2, 1.5))]
+        pts = np.vstack(boxes) + rng.normal(0, 0.01, (sum(b.shape[0] for b in boxes), 2))
+        start = (gx + rng.uniform(-0.3, 0.3), rng.uniform(0.2, 0.5))
+        plan = GridPlanner().plan(pts, start_xz=start, goal_xz=(gx, 3.0))
+        assert plan.found, plan.reason
+        c = plan.carrot(start, 1.2)
+        near_now = np.hypot(pts[:, 0] - start[0], pts[:, 1] - start[1]) < 0.25
+        assert segment_clearance(start, c, pts[~near_now]) >= 0.25 - 1e-3, trial

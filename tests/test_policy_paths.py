@@ -151,3 +151,57 @@ def test_no_progress_for_a_while_starts_an_escape_to_the_more_open_side():
     for k in range(0, 12 * 15):
         cmd = pol.command([], map_xz=wall, T_world_rig=T, t_ns=int(k * 1e9 / 15))
     assert "escaping" not in cmd.reason.text
+
+
+def test_a_route_through_a_narrow_gap_is_followed_though_a_wider_way_is_open():
+    # boards ahead leave a 0.56 m gap to the front right (room for the robot with the narrow
+    # margin only). The route goes through the gap: the policy takes its
+    # bearing with the narrow corridor rather than the open way, which leads elsewhere
+    from quorumstereo.policy import _decide_xz
+
+    gx = 0.225  # the gap's centre: 0.56 m between two boards across z = 0.9
+    left_box = np.c_[np.linspace(-1.5, gx - 0.28, 40), np.full(40, 0.9)]
+    right_box = np.c_[np.linspace(gx + 0.28, 1.5, 30), np.full(30, 0.9)]
+    xz = np.vstack([left_box, right_box])
+    tag = np.full(xz.shape[0], -2, np.int64)
+    cfg = CFG.replace(goal_xz_m=(0.3, 3.0))
+    carrot = np.array([gx * 1.2 / 0.9, 1.2])  # the route's next point, through the gap's middle
+    bearing = math.atan2(-carrot[0], carrot[1])  # positive left
+    free = _decide_xz(xz, tag, cfg.replace(goal_xz_m=None), goal_bearing_rad=bearing)
+    # by the bearing alone, the gap is too narrow for the full margin: another heading
+    assert abs(free.heading_rad - bearing) > math.radians(5) and "narrow" not in free.reason.text
+    cmd = _decide_xz(xz, tag, cfg, T_world_rig=np.eye(4), route=(bearing, None, float(np.hypot(*carrot))))
+    assert cmd.heading_rad == pytest.approx(bearing)
+    assert "narrow" in cmd.reason.text
+    # its corridor (0.25 m half-width) along the route's bearing is free to the route's point
+    s = -xz[:, 0] * math.sin(bearing) + xz[:, 1] * math.cos(bearing)
+    lat = xz[:, 0] * math.cos(bearing) + xz[:, 1] * math.sin(bearing)
+    assert not np.any((np.abs(lat) <= 0.25) & (s > 0) & (s < np.hypot(*carrot)))
+
+
+def test_progress_along_the_route_counts_though_the_straight_distance_does_not_shrink():
+    # a wall across the way: the robot stands still until the route is taken (after
+    # plan_when_stuck_s), then moves sideways along it, towards the wall's right end. The straight
+    # distance to the goal grows, the route's length shrinks: that is progress, no escape.
+    # The route's length (about 4 m) is longer than the straight distance it replaces (3 m): the
+    # switch itself is neither progress nor a step back
+    cfg = CFG.replace(goal_xz_m=(0.0, 3.0), plan_when_stuck_s=4.0)
+    wall = np.c_[np.linspace(-1.6, 0.8, 60), np.full(60, 0.8)]  # its right end is the nearer
+    pol = MotionPolicy(cfg)
+    texts = []
+    x = 0.0
+    for k in range(int(15 * (cfg.plan_when_stuck_s + cfg.stuck_time_s + 2))):
+        T = np.eye(4)
+        T[0, 3] = x
+        texts.append(pol.command([], map_xz=wall - [x, 0.0], T_world_rig=T, t_ns=int(k * 1e9 / 15)).reason.text)
+        if any("route around" in t for t in texts):
+            x += 0.006
+    assert any("route around" in t for t in texts)
+    assert not any("escaping" in t for t in texts)
+    # standing still, it escapes stuck_time_s after the last progress (the route's switch does
+    # not restart the clock)
+    pol = MotionPolicy(cfg)
+    texts = [pol.command([], map_xz=wall, T_world_rig=np.eye(4), t_ns=int(k * 1e9 / 15)).reason.text
+             for k in range(int(15 * (cfg.stuck_time_s + 1)))]
+    first = next(k for k, t in enumerate(texts) if "escaping" in t)
+    assert first <= 15 * cfg.stuck_time_s + 2

@@ -229,6 +229,7 @@ class Plan:
     _field: np.ndarray | None = None
     _origin: tuple[float, float] = (0.0, 0.0)
     _cell: float = 0.05
+    _points: np.ndarray | None = None
 
     @property
     def detour(self) -> bool:
@@ -243,7 +244,10 @@ class Plan:
         leaving the lethal zone the robot stands in is allowed), the one of least ``segment
         length + cost to go``. In open space it lies on the straight line to the goal (the
         grid's 8-connected path would start along a diagonal); round a corner, on the way
-        round it.
+        round it. The grid's distances are between cell centres, a few centimetres off the
+        points' own: the chosen segment is checked against the points themselves, and the
+        best candidate whose segment keeps ``clearance_m`` from every point (or does not come
+        nearer one the robot is nearer already) is taken.
         """
         if not self.found or self.path_xz.shape[0] == 0:
             return None
@@ -265,11 +269,36 @@ class Plan:
         free_seen = np.cumsum(~hit, axis=1) > 0
         bad = np.cumsum(hit & free_seen, axis=1) > 0
         cost = np.where(inside & ~hit & ~bad, s[None, :] + field[i, j], np.inf)
-        k = int(np.argmin(cost))
-        if not np.isfinite(cost.flat[k]):
+        flat = cost.ravel()
+        n_ok = int(np.isfinite(flat).sum())
+        if n_ok == 0:
             return self.path_xz[min(1, self.path_xz.shape[0] - 1)].copy()
+        order = np.argsort(flat, kind="stable")[:min(n_ok, 64)]
+        k = self._exact_clear(q, X.ravel()[order], Z.ravel()[order])
+        k = int(order[0] if k < 0 else order[k])
         r, m = divmod(k, s.size)
         return np.array([X[r, m], Z[r, m]])
+
+    def _exact_clear(self, q: np.ndarray, X: np.ndarray, Z: np.ndarray) -> int:
+        """Index of the first end point whose segment from ``q`` keeps the clearance from the
+        points themselves (-1: none, or no points kept)."""
+        P = self._points
+        if P is None or P.shape[0] == 0:
+            return 0
+        reach = float(np.max(np.hypot(X - q[0], Z - q[1]))) + self.clearance_m
+        d_now = np.hypot(P[:, 0] - q[0], P[:, 1] - q[1])
+        near = d_now < reach
+        if not near.any():
+            return 0
+        P, allowed = P[near], np.minimum(d_now[near], self.clearance_m) - 1e-6
+        for k in range(X.size):
+            e = np.array([X[k] - q[0], Z[k] - q[1]])
+            L2 = float(e @ e)
+            t = np.clip(((P[:, 0] - q[0]) * e[0] + (P[:, 1] - q[1]) * e[1]) / max(L2, 1e-12), 0.0, 1.0)
+            d = np.hypot(P[:, 0] - q[0] - t * e[0], P[:, 1] - q[1] - t * e[1])
+            if np.all(d >= allowed):
+                return k
+        return -1
 
 
 class GridPlanner:
@@ -434,5 +463,6 @@ class GridPlanner:
         else:
             why = f"straight route: {length:.1f} m"
         base["_field"] = field
+        base["_points"] = pts
         return Plan(True, path, length, reason=why, nearest_xz=near_xz, nearest_m=near_m,
                     ms=1e3 * (time.perf_counter() - t0), **base)

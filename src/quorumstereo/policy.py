@@ -165,7 +165,10 @@ class PolicyConfig:
     narrow_margin_m : float
         When no heading is clear with ``safety_margin_m``, the headings are searched again with
         this smaller margin (a narrow gap the robot still fits through); the stop guard then
-        uses the same, narrower corridor.
+        uses the same, narrower corridor. So too when a route is followed (see ``plan_every_s``)
+        and its next point's bearing is free with this margin only: the planner keeps that
+        clearance, and a wider way elsewhere would leave the route (rendered rooms, dev seed
+        101 #6: a row of boxes with 0.65 m gaps, the robot turned to and fro at a gap's mouth).
     arc_horizon_s : float
         The command is checked along the arc the robot would drive in this time: no known
         point may come nearer the robot's centre than ``robot_width_m / 2 + arc_margin_m``
@@ -680,6 +683,7 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     safety = _safety_from_xz(xz, tag, cfg)
     goal_dist = None
     route_note = None
+    on_route = False  # steering by the route's next point
     admit = cfg.admit_distance_m
     if goal_bearing_rad is not None:
         theta_goal = float(_num("goal_bearing_rad", goal_bearing_rad))
@@ -688,6 +692,7 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         if route is not None and goal_dist > cfg.goal_tolerance_m:
             if route[0] is not None:
                 theta_goal = float(route[0])
+                on_route = True
                 # the planner found the straight way to its next point free (with the narrow
                 # margin): a heading need only be free that far to be admitted
                 admit = min(admit, max(0.5, float(route[2])))
@@ -709,10 +714,24 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     headings = np.arange(-n, n + 1) * (math.pi / n)
     headings = headings[headings < math.pi - 1e-9]  # -pi .. pi (exclusive)
     need = cfg.lookahead_m if goal_dist is None else min(cfg.lookahead_m, goal_dist + 0.05)
+    if on_route:
+        # steering by a route: its next point's own bearing is a candidate, and a heading is
+        # fully clear when it is free to that point (the route goes on from there)
+        headings = np.sort(np.append(headings, theta_goal))
+        need = min(need, admit)
     cap = max(cfg.lookahead_m, cfg.slow_distance_m)
     free, lim = _free_distances(xz, headings, c, cap)
     clear = free >= min(need, admit) - 1e-9  # admissible headings
     narrow = False
+    i_route = int(np.argmin(np.abs(_wrap(headings - theta_goal))))
+    if on_route and not clear[i_route] and cfg.narrow_margin_m < cfg.safety_margin_m:
+        # the route's way is free with the narrow margin only (the planner keeps that clearance):
+        # take the narrow corridor, rather than a wider way that leads elsewhere
+        c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
+        free_n, lim_n = _free_distances(xz, headings, c_n, cap)
+        if free_n[i_route] >= min(need, admit) - 1e-9:
+            c, free, lim, narrow = c_n, free_n, lim_n, True
+            clear = free >= min(need, admit) - 1e-9
     if not clear.any() and cfg.narrow_margin_m < cfg.safety_margin_m:
         # no heading clear with the full margin: a narrow gap the robot still fits through
         c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
@@ -900,6 +919,7 @@ class MotionPolicy:
         self._prev_cmd = None
         self._prev_t = None
         self._best = None  # (nearest distance to the goal so far, time it was reached)
+        self._best_measure = None  # what that distance is: "straight", or along the "route"
         self._escape = None  # (world heading, until time s, side)
         self._escapes = 0
         self._last_side = 0
@@ -968,10 +988,17 @@ class MotionPolicy:
         if dist <= cfg.goal_tolerance_m or cfg.stuck_time_s <= 0:
             self._escape = None
             return None
+        measure = "straight"
         if self._plan is not None and self._plan.found:
             dist = self._plan.length_m
+            measure = "route"
         if route_bearing is not None:
             theta_goal = route_bearing
+        if self._best is not None and measure != self._best_measure:
+            # the measure changed (the straight distance, the route's length): the same place is
+            # neither progress nor a step back; the time since the last progress runs on
+            self._best = (dist, self._best[1])
+        self._best_measure = measure
         if self._best is None or dist < self._best[0] - cfg.stuck_progress_m:
             self._best = (dist, t_s)
         if self._escape is not None and t_s >= self._escape[1]:
