@@ -7,7 +7,8 @@ import pytest
 
 from quorumstereo import synth
 from quorumstereo.rig import StereoRig
-from quorumstereo.simulate import (Mover, ObstacleMemory, Room, Shape, StereoBMDetector, clearance,
+from quorumstereo.simulate import (GroundTruthDetector, Mover, ObstacleMemory, Room, Shape, StereoBMDetector,
+                                   clearance,
                                    command_simulate, make_room, min_clearance, obstacle_shapes, robot_footprint,
                                    robot_pose_matrix, room_is_solvable, room_seed, simulate_room, summarize,
                                    wall_shapes)
@@ -138,6 +139,26 @@ def test_stereobm_detector_finds_a_box():
         StereoBMDetector(rig, num_disparities=100)
 
 
+def test_ground_truth_detector_is_exact_and_needs_its_depth():
+    rig = StereoRig.seed().scaled(320, 240)
+    scene = synth.box_scene(rig, box_z_m=1.2, box_size_m=(0.6, 0.6, 0.4))
+    pair = synth.render_pair(scene, rig)
+    det = GroundTruthDetector(rig, stride_px=4)
+    with pytest.raises(ValueError, match="set_depth"):
+        det.locate(pair.left, pair.right)
+    with pytest.raises(ValueError, match="depth must be 240x320"):
+        det.set_depth(np.zeros((10, 10)))
+    det.set_depth(pair.depth_m)
+    res = det.locate(pair.left, pair.right)
+    assert res.engine == "truth" and len(res) > 100
+    u, v = res.uv[:, 0].astype(int), res.uv[:, 1].astype(int)
+    np.testing.assert_allclose(res.points[:, 2], pair.depth_m[v, u], rtol=1e-9)
+    box = [o for o in res.obstacles if abs(o.nearest_distance - 1.2) < 0.02]
+    assert box, [o.nearest_distance for o in res.obstacles]
+    with pytest.raises(ValueError, match="set_depth"):  # one depth, one frame
+        det.locate(pair.left, pair.right)
+
+
 def _hand_made_room(index, obstacles, goal=(0.0, 3.6)):
     tex = [synth.Texture(kind="noise", scale_m=0.6, color_bgr=(0.5 + 0.05 * k, 0.55, 0.6 - 0.05 * k), seed=40 + k)
            for k in range(8)]
@@ -170,6 +191,14 @@ def test_short_closed_loop_reaches_its_goals(tmp_path):
     s = summarize(results)
     assert s["reached"] == 2 and s["targets"]["no_collision"]
     json.dumps(s, allow_nan=False)
+
+
+def test_closed_loop_with_perfect_perception():
+    rig = StereoRig.seed().scaled(320, 240)
+    room = _hand_made_room(0, [synth.Box(0.0, 1.9, (0.6, 0.7, 0.4))])
+    res = simulate_room(room, rig=rig, engine="truth", max_steps=200)
+    assert res.engine == "truth" and res.reached and res.collisions == 0, res
+    assert res.reasons.get("avoid", 0) > 0
 
 
 def test_command_simulate_errors():

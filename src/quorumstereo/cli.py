@@ -319,7 +319,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="static obstacles per room")
     p.add_argument("--video", metavar="OUT", help="top-down animation of the first room(s) (.mp4, .avi, .gif)")
     p.add_argument("--video-rooms", type=int, default=1)
-    p.add_argument("--engine", choices=("bacteria", "scan", "stereobm"), default="bacteria")
+    p.add_argument("--engine", choices=("bacteria", "scan", "stereobm", "truth"), default="bacteria",
+                   help="obstacle detector; truth: the rendered exact depth (perfect perception, for comparison)")
     p.add_argument("--compare-stereobm", action="store_true", help="also drive the rooms with StereoBM")
     p.add_argument("--rig", help="rig file with a mount height (default: the paper's rig)")
     p.add_argument("--size", help="render and process at WxH")

@@ -1,10 +1,11 @@
 """Closed-loop simulation: a differential-drive robot driven through rendered rooms.
 
 At each step (``dt = 1/15 s``) the stereo pair is rendered (:mod:`quorumstereo.synth`) from the
-robot's true pose, the obstacles are located (the bacterial colony, or OpenCV StereoBM for
-comparison), the motion policy (:mod:`quorumstereo.policy`) gives a command, and the robot moves
-by unicycle kinematics with a little odometry noise; moving obstacles move. The run ends at the
-goal or after ``max_steps``.
+robot's true pose, the obstacles are located (the bacterial colony; for comparison OpenCV
+StereoBM, or the rendered exact depth: what the policy does with perfect perception), the motion
+policy (:mod:`quorumstereo.policy`) gives a command, and the robot moves by unicycle kinematics
+with a little odometry noise; moving obstacles move. The run ends at the goal or after
+``max_steps``.
 
 Frames, stated once: the **world** frame has the rig frame's axes (``x`` right, ``y`` up,
 ``z`` forward at the start); the robot moves in the world's ``x-z`` plane, its **yaw** ``psi``
@@ -58,13 +59,14 @@ from .policy import Command, MotionPolicy, PolicyConfig
 from .result import LocateResult
 from .rig import StereoRig, atomic_write_text
 
-__all__ = ["Shape", "Mover", "Room", "RoomResult", "StereoBMDetector", "ObstacleMemory", "make_room",
-           "simulate_room", "simulate_rooms", "summarize", "command_simulate", "robot_footprint",
+__all__ = ["Shape", "Mover", "Room", "RoomResult", "StereoBMDetector", "GroundTruthDetector", "ObstacleMemory",
+           "make_room", "simulate_room", "simulate_rooms", "summarize", "command_simulate", "robot_footprint",
            "obstacle_shapes", "wall_shapes", "clearance", "min_clearance", "robot_pose_matrix",
            "room_is_solvable", "room_seed", "ENGINES", "DT_S"]
 
 #: Obstacle detectors of the loop.
-ENGINES = ("bacteria", "scan", "stereobm")
+#: ``truth`` is :class:`GroundTruthDetector` (exact depth: what the policy does with perfect perception).
+ENGINES = ("bacteria", "scan", "stereobm", "truth")
 #: Control period: 15 frames per second.
 DT_S = 1.0 / 15.0
 _NS = 1_000_000_000
@@ -578,28 +580,74 @@ class StereoBMDetector:
         vs, us = self._grid
         d = disp16[vs, us].astype(np.float64) / 16.0
         ok = d > 0
-        uv = np.c_[us[ok], vs[ok]].astype(np.float64)
-        d = d[ok]
-        pts = self.rig.triangulate(uv, d)
-        vol = self.volume
-        inside = (pts[:, 2] >= vol.z_m[0]) & (pts[:, 2] <= vol.z_m[1])
-        if vol.x_m is not None:
-            inside &= (pts[:, 0] >= vol.x_m[0]) & (pts[:, 0] <= vol.x_m[1])
-            inside &= (pts[:, 1] >= vol.y_m[0]) & (pts[:, 1] <= vol.y_m[1])
-        pts, uv, d = pts[inside], uv[inside], d[inside]
-        fit = np.ones(d.size)
-        cfg = self.config
-        ids, obstacles, on_floor = group_obstacles(pts, uv, fit, mount_height_m=self.rig.mount_height_m,
-                                                   floor_tolerance_m=cfg.floor_tolerance_m,
-                                                   link_radius_m=cfg.link_radius_m,
-                                                   min_points=cfg.min_obstacle_points)
-        t2 = time.perf_counter()
-        return LocateResult(points=pts, uv=uv, disparity=d, fitness=fit, obstacle=ids, obstacles=obstacles,
-                            rig=self.rig, volume=vol, config={"num_disparities": self.num_disparities,
-                                                              "stride_px": self.stride},
-                            timing_ms={"disparity": 1e3 * (t1 - t0), "obstacles": 1e3 * (t2 - t1),
-                                       "total": 1e3 * (t2 - t0)}, engine="stereobm",
-                            stats={"points": int(pts.shape[0])}, on_floor=on_floor)
+        return _grid_result(self.rig, self.config, self.volume, np.c_[us[ok], vs[ok]].astype(np.float64), d[ok],
+                            t0, t1, engine="stereobm", config={"num_disparities": self.num_disparities,
+                                                               "stride_px": self.stride})
+
+
+class GroundTruthDetector:
+    """The rendered left view's exact depth as the obstacle detector: what the policy does
+    with perfect perception.
+
+    An upper bound for the loop, not a sensor: it separates what the motion policy misses
+    from what perception misses. The depth of each frame is handed over by the simulator
+    (:meth:`set_depth`, from :func:`quorumstereo.synth.render_pair`); it is sampled on the grid
+    of :class:`StereoBMDetector` (``stride_px``), every pixel with a surface at its centre
+    (whether the right camera sees it or not), triangulated, kept inside the locator's search
+    volume and grouped the same way.
+    """
+
+    def __init__(self, rig: StereoRig, config: LocatorConfig | None = None, *, stride_px: int = 12):
+        from .locator import search_volume
+
+        self.rig = rig
+        self.config = config or LocatorConfig()
+        self.stride = int(stride_px)
+        if self.stride <= 0:
+            raise ValueError(f"stride_px must be positive; got {stride_px}")
+        self.volume = search_volume(rig, self.config)
+        vs, us = np.mgrid[0:rig.height:self.stride, 0:rig.width:self.stride]
+        self._grid = (vs.ravel(), us.ravel())
+        self._depth = None
+
+    def set_depth(self, depth_m: np.ndarray) -> None:
+        """The next frame's ``(H, W)`` depth of the left view (m, ``inf`` where nothing is hit)."""
+        depth_m = np.asarray(depth_m, dtype=np.float64)
+        if depth_m.shape != (self.rig.height, self.rig.width):
+            raise ValueError(f"depth must be {self.rig.height}x{self.rig.width}; got {depth_m.shape}")
+        self._depth = depth_m
+
+    def locate(self, left: np.ndarray, right: np.ndarray) -> LocateResult:
+        if self._depth is None:
+            raise ValueError("GroundTruthDetector needs the frame's depth first (set_depth)")
+        t0 = time.perf_counter()
+        vs, us = self._grid
+        z = self._depth[vs, us]
+        ok = np.isfinite(z) & (z > 0)
+        d = self.rig.focal_baseline / z[ok] - self.rig.doffs
+        self._depth = None  # one depth, one frame
+        return _grid_result(self.rig, self.config, self.volume, np.c_[us[ok], vs[ok]].astype(np.float64), d,
+                            t0, time.perf_counter(), engine="truth", config={"stride_px": self.stride})
+
+
+def _grid_result(rig: StereoRig, cfg: LocatorConfig, vol, uv: np.ndarray, d: np.ndarray, t0: float, t1: float, *,
+                 engine: str, config: dict) -> LocateResult:
+    """Points of a grid detector: triangulated, inside the search volume, grouped into obstacles."""
+    pts = rig.triangulate(uv, d)
+    inside = (pts[:, 2] >= vol.z_m[0]) & (pts[:, 2] <= vol.z_m[1])
+    if vol.x_m is not None:
+        inside &= (pts[:, 0] >= vol.x_m[0]) & (pts[:, 0] <= vol.x_m[1])
+        inside &= (pts[:, 1] >= vol.y_m[0]) & (pts[:, 1] <= vol.y_m[1])
+    pts, uv, d = pts[inside], uv[inside], d[inside]
+    fit = np.ones(d.size)
+    ids, obstacles, on_floor = group_obstacles(pts, uv, fit, mount_height_m=rig.mount_height_m,
+                                               floor_tolerance_m=cfg.floor_tolerance_m,
+                                               link_radius_m=cfg.link_radius_m, min_points=cfg.min_obstacle_points)
+    t2 = time.perf_counter()
+    return LocateResult(points=pts, uv=uv, disparity=d, fitness=fit, obstacle=ids, obstacles=obstacles, rig=rig,
+                        volume=vol, config=config, timing_ms={"disparity": 1e3 * (t1 - t0), "obstacles": 1e3 * (t2 - t1),
+                                                              "total": 1e3 * (t2 - t0)}, engine=engine,
+                        stats={"points": int(pts.shape[0])}, on_floor=on_floor)
 
 
 _KEY_MUL = 1 << 21  # cell keys: x * _KEY_MUL + z (cells of 5 cm: +-50 km)
@@ -777,6 +825,8 @@ def _with_shadow(points_in_rig: np.ndarray, shadow_m: float, step_m: float = 0.0
 def _make_detector(engine: str, rig: StereoRig, config: LocatorConfig):
     if engine == "stereobm":
         return StereoBMDetector(rig, config)
+    if engine == "truth":
+        return GroundTruthDetector(rig, config)
     from .locator import Locator
 
     return Locator(rig, config.replace(engine=engine))
@@ -803,7 +853,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     room : Room
     rig : StereoRig, optional
         Camera rig (default the paper's, 800x600); its mount height must be the room's.
-    engine : {'bacteria', 'scan', 'stereobm'}
+    engine : {'bacteria', 'scan', 'stereobm', 'truth'}
+        ``truth``: the exact depth of the rendered left view (:class:`GroundTruthDetector`).
     locator_config : LocatorConfig, optional
     policy_config : PolicyConfig, optional
         The goal and the mount height are set from the room and the rig.
@@ -909,8 +960,14 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
             T_true = robot_pose_matrix(x, z, yaw)
             T_bel = robot_pose_matrix(bx, bz, byaw)
             t0 = time.perf_counter()
-            left, right = synth.render_images(scene, rig, T_world_rig=T_true, effects_left=el, effects_right=er,
-                                              seed=(room.seed + step) % (2**31))
+            if engine == "truth":
+                pair = synth.render_pair(scene, rig, T_world_rig=T_true, effects_left=el, effects_right=er,
+                                         seed=(room.seed + step) % (2**31))
+                left, right = pair.left, pair.right
+                det.set_depth(pair.depth_m)
+            else:
+                left, right = synth.render_images(scene, rig, T_world_rig=T_true, effects_left=el, effects_right=er,
+                                                  seed=(room.seed + step) % (2**31))
             t1 = time.perf_counter()
             res = _detect(det, left, right, t_ns, T_bel, stream)
             pts = res.points
@@ -1312,7 +1369,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         Most moving obstacles per room (each room draws 0 to ``moving``).
     video : str, optional
         Top-down animation of room 0 (``.mp4``, ``.avi`` or ``.gif``); see ``video_rooms``.
-    engine : {'bacteria', 'scan', 'stereobm'}
+    engine : {'bacteria', 'scan', 'stereobm', 'truth'}
     rig : str, optional
         Rig file (with a mount height); default the paper's rig.
     max_steps : int
