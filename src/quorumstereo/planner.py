@@ -281,7 +281,7 @@ class Plan:
 
     def _exact_clear(self, q: np.ndarray, X: np.ndarray, Z: np.ndarray) -> int:
         """Index of the first end point whose segment from ``q`` keeps the clearance from the
-        points themselves (-1: none, or no points kept)."""
+        points themselves (0 when no point is near enough to matter, -1 when none does)."""
         P = self._points
         if P is None or P.shape[0] == 0:
             return 0

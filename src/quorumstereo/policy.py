@@ -723,21 +723,17 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     free, lim = _free_distances(xz, headings, c, cap)
     clear = free >= min(need, admit) - 1e-9  # admissible headings
     narrow = False
-    i_route = int(np.argmin(np.abs(_wrap(headings - theta_goal))))
-    if on_route and not clear[i_route] and cfg.narrow_margin_m < cfg.safety_margin_m:
-        # the route's way is free with the narrow margin only (the planner keeps that clearance):
-        # take the narrow corridor, rather than a wider way that leads elsewhere
-        c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
-        free_n, lim_n = _free_distances(xz, headings, c_n, cap)
-        if free_n[i_route] >= min(need, admit) - 1e-9:
-            c, free, lim, narrow = c_n, free_n, lim_n, True
-            clear = free >= min(need, admit) - 1e-9
-    if not clear.any() and cfg.narrow_margin_m < cfg.safety_margin_m:
-        # no heading clear with the full margin: a narrow gap the robot still fits through
+    err = np.abs(_wrap(headings - theta_goal))
+    i_goal = int(np.argmin(err))
+    route_blocked = on_route and not clear[i_goal]
+    if (route_blocked or not clear.any()) and cfg.narrow_margin_m < cfg.safety_margin_m:
+        # the narrow corridor (the robot still fits): taken when no heading is clear with the full
+        # margin, or when the route's own way is free with the narrow margin only (the planner
+        # keeps that clearance; a wider way would lead elsewhere)
         c_n = 0.5 * cfg.robot_width_m + cfg.narrow_margin_m
         free_n, lim_n = _free_distances(xz, headings, c_n, cap)
         clear_n = free_n >= min(need, admit) - 1e-9
-        if clear_n.any():
+        if (route_blocked and clear_n[i_goal]) or (not clear.any() and clear_n.any()):
             c, free, lim, clear, narrow = c_n, free_n, lim_n, clear_n, True
     full = free >= need - 1e-9
 
@@ -745,8 +741,6 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         j = lim[i_heading]
         return None if j < 0 else int(tag[j])
 
-    err = np.abs(_wrap(headings - theta_goal))
-    i_goal = int(np.argmin(err))
     if clear.any():
         cost = err + cfg.shortfall_weight * np.clip((need - free) / need, 0.0, 1.0)
         cost = np.where(clear, cost, np.inf)
