@@ -405,3 +405,98 @@ def test_a_few_points_on_another_face_are_not_taken_for_motion():
         assert [t.id for t in tracks] == [0] and tracks[0].state == "confirmed"
         assert tracks[0].nearest_distance == pytest.approx(1.5, abs=0.05)
         assert tracks[0].speed < 0.15
+
+
+# ---------------------------------------------------------------------- kernels
+def slow_stats(points, uv, disp):
+    """The obvious numpy version of ``tracking._stats_into`` (the tracker's measurement before
+    it had a kernel)."""
+    def q_sorted(a, q):
+        h = (a.size - 1) * q
+        i = int(h)
+        j = min(i + 1, a.size - 1)
+        return float(a[i] + (h - i) * (a[j] - a[i]))
+
+    xs, ys, zs = np.sort(points[:, 0]), np.sort(points[:, 1]), np.sort(points[:, 2])
+    k = min(zs.size, max(3, zs.size // 10))
+    out = [q_sorted(xs, 0.5), q_sorted(ys, 0.5), q_sorted(zs[:k], 0.5), *points.mean(axis=0),
+           *points.min(axis=0), *points.max(axis=0), q_sorted(xs, 0.1), q_sorted(xs, 0.9)]
+    if uv.shape[0]:
+        out += [float((uv[:, 0] - disp).min()), float(uv[:, 0].max())]
+    else:
+        out += [np.nan, np.nan]
+    return np.array(out)
+
+
+def kernel_cases(rng):
+    """Point sets that a selection can trip on: tiny, sorted, reversed, constant, many ties."""
+    for n in list(range(1, 40)) + [63, 64, 65, 100, 127, 128, 129, 257, 1000, 4000]:
+        yield rng.normal(size=(n, 3))
+        yield rng.integers(0, 4, size=(n, 3)).astype(np.float64)  # ties
+    for n in (17, 50, 300, 2000):
+        s = np.linspace(-1.0, 2.0, n)
+        yield np.column_stack([s, s[::-1], np.full(n, 0.7)])  # sorted, reversed, constant
+        organ = np.concatenate([s[::2], s[1::2][::-1]])
+        yield np.column_stack([organ, np.roll(s, n // 3), -organ])
+
+
+def test_stats_kernel_matches_numpy_exactly():
+    from quorumstereo.tracking import _N_STATS, _point_stats
+    rng = np.random.default_rng(3)
+    for p in kernel_cases(rng):
+        n = p.shape[0]
+        uv = rng.uniform(0, 320, (n, 2))
+        disp = rng.uniform(1, 40, n)
+        want = slow_stats(p, uv, disp)
+        got = _point_stats(p, uv, disp)
+        assert got.shape == (_N_STATS,)
+        np.testing.assert_array_equal(got, want)  # bit-identical, not close
+        np.testing.assert_array_equal(_point_stats(p, None, None)[:14], want[:14])
+        assert np.isnan(_point_stats(p, None, None)[14:]).all()
+    uv[3, 0] = np.nan  # a NaN pixel makes the pixel bounds NaN, as np.min and np.max do
+    assert np.isnan(_point_stats(p, uv, disp)[14:]).all()
+
+
+def test_selection_kernel_places_the_order_statistic():
+    from quorumstereo.tracking import _select
+    rng = np.random.default_rng(4)
+    for a in kernel_cases(rng):
+        want = np.sort(a[:, 0])
+        lo = int(rng.integers(0, want.size))
+        for k in sorted({lo, min(lo + 1, want.size - 1), (lo + want.size - 1) // 2, want.size - 1}):
+            # what an earlier selection leaves: the lo smallest first, in any order
+            rest = want[lo:][rng.permutation(want.size - lo)] if k % 2 else want[lo:][::-1]
+            b = np.concatenate([want[:lo][rng.permutation(lo)], rest])
+            assert _select(b, lo, k) == k + 1
+            assert b[k] == want[k]
+            assert (b[lo:k] <= b[k]).all() and (b[k + 1:] >= b[k]).all()
+            np.testing.assert_array_equal(np.sort(b), want)  # a permutation
+
+
+def test_group_kernel_matches_numpy_selection():
+    from quorumstereo.tracking import _N_STATS, _group_stats
+    rng = np.random.default_rng(5)
+    for n in (0, 1, 7, 300):
+        ids = rng.integers(-1, 4, n)
+        pts = rng.normal(size=(n, 3))
+        if n > 5:
+            pts[rng.integers(0, n, 4), rng.integers(0, 3, 4)] = [np.nan, np.inf, -np.inf, np.nan]
+        uv, disp = rng.uniform(0, 320, (n, 2)), rng.uniform(1, 40, n)
+        groups = np.array([2, 0, 5, 1])  # 5: no points
+        k = groups.size
+        p_g, uv_g, d_g = np.empty((n, 3)), np.empty((n, 2)), np.empty(n)
+        start, count, stats = np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64), np.full((k, _N_STATS), -7.0)
+        _group_stats(ids, pts, uv, disp, groups, np.empty(n, dtype=np.int64), p_g, uv_g, d_g, start, count,
+                     np.empty(n), stats)
+        finite = np.all(np.isfinite(pts), axis=1)
+        for g, oid in enumerate(groups):
+            sel = (ids == oid) & finite
+            assert count[g] == sel.sum()
+            a, b = start[g], start[g] + count[g]
+            np.testing.assert_array_equal(p_g[a:b], pts[sel])  # in their order
+            np.testing.assert_array_equal(uv_g[a:b], uv[sel])
+            np.testing.assert_array_equal(d_g[a:b], disp[sel])
+            if count[g]:
+                np.testing.assert_array_equal(stats[g], slow_stats(pts[sel], uv[sel], disp[sel]))
+            else:
+                assert (stats[g] == -7.0).all()

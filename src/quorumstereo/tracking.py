@@ -51,11 +51,14 @@ velocity error.
 from __future__ import annotations
 
 import collections
+import copy
+import functools
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Iterable, Sequence
 
 import numpy as np
+from numba import njit
 
 from .result import LocateResult
 
@@ -317,63 +320,238 @@ class _Measurement:
         return self.cut != 0
 
 
-def _quantile_sorted(a: np.ndarray, q: float) -> float:
-    """``np.quantile(a, q)`` (linear interpolation) of an already sorted, non-empty array."""
-    h = (a.size - 1) * q
+# layout of the statistics of one obstacle's points (see _stats_into)
+_S_FRONT = slice(0, 3)    # median x, median y, robust nearest z
+_S_CENTROID = slice(3, 6)  # mean
+_S_LO = slice(6, 9)        # bounds
+_S_HI = slice(9, 12)
+_S_XQ10, _S_XQ90 = 12, 13  # 10th and 90th percentiles of x
+_S_U_RIGHT_MIN, _S_U_MAX = 14, 15  # least u - d (right image), largest u (left image); NaN without pixels
+_N_STATS = 16
+
+
+@njit(cache=True, nogil=True)
+def _select(a, lo, k):
+    """Reorder ``a[lo:]`` so that ``a[k]`` holds its ``(k - lo)``-th smallest value, with none
+    larger before it and none smaller after it (``lo <= k < a.size``; finite values).
+    Returns ``k + 1``: the start of what is left unordered."""
+    hi = a.size
+    if k == lo:  # the least: one scan
+        m = lo
+        for i in range(lo + 1, hi):
+            if a[i] < a[m]:
+                m = i
+        a[lo], a[m] = a[m], a[lo]
+        return k + 1
+    rounds = 8
+    n = hi - lo
+    while n > 1:
+        rounds += 2
+        n >>= 1
+    while hi - lo > 16 and rounds > 0:  # quickselect, median-of-three pivot
+        rounds -= 1
+        mid = (lo + hi - 1) // 2
+        x, y, z = a[lo], a[mid], a[hi - 1]
+        pivot = max(min(x, y), min(max(x, y), z))
+        i, j = lo, hi - 1
+        while i <= j:
+            while a[i] < pivot:
+                i += 1
+            while a[j] > pivot:
+                j -= 1
+            if i <= j:
+                a[i], a[j] = a[j], a[i]
+                i += 1
+                j -= 1
+        # a[lo:j + 1] <= pivot, a[j + 1:i] == pivot, a[i:hi] >= pivot
+        if k <= j:
+            hi = j + 1
+        elif k >= i:
+            lo = i
+        else:
+            return k + 1
+    a[lo:hi].sort()  # a short range, or too many rounds
+    return k + 1
+
+
+@njit(cache=True, nogil=True)
+def _quantile_selected(a, n, q):
+    """``np.quantile(a[:n], q)`` (linear interpolation) once the two order statistics it needs,
+    those at ``int((n - 1) q)`` and the next (:func:`_quantile_positions`), are in place."""
+    h = (n - 1) * q
     i = int(h)
-    j = min(i + 1, a.size - 1)
-    return float(a[i] + (h - i) * (a[j] - a[i]))
+    j = min(i + 1, n - 1)
+    return a[i] + (h - i) * (a[j] - a[i])
 
 
-def _robust_nearest(z: np.ndarray) -> float:
-    z = np.sort(z)
-    k = min(z.size, max(3, z.size // 10))
-    return _quantile_sorted(z[:k], 0.5)
+@njit(cache=True, nogil=True)
+def _quantile_positions(n, q):
+    i = int((n - 1) * q)
+    return i, min(i + 1, n - 1)
 
 
-def _cut(uv, disp, width: int | None, margin_px: float) -> int:
-    """Which side border of the stereo view points reach: -1 the right image's left edge
-    (the left of the view), +1 the left image's right edge, 2 both, 0 neither."""
-    if uv is None or width is None or not uv.shape[0]:
-        return 0
-    left = float((uv[:, 0] - disp).min()) < margin_px
-    right = float(uv[:, 0].max()) > width - 1 - margin_px
-    return 2 if (left and right) else (-1 if left else (1 if right else 0))
+@njit(cache=True, nogil=True)
+def _stats_into(points, uv, disp, buf, out):
+    """Statistics of one obstacle's finite points into ``out`` (``_N_STATS``; layout ``_S_*``).
+
+    ``points`` (n >= 1, 3), ``uv`` (n or 0, 2) left pixels, ``disp`` (n or 0,) disparities,
+    ``buf`` (>= n,) scratch. Medians and percentiles interpolate linearly (``np.quantile``;
+    the order statistics they need are selected, not sorted); the robust nearest ``z`` is the
+    median of the ``max(3, n // 10)`` smallest (at most ``n``); the mean sums in order (as
+    ``np.mean(axis=0)``); the pixel bounds are NaN when a pixel is (as ``np.min``, ``np.max``).
+    """
+    n = points.shape[0]
+    s = buf[:n]
+    # x: its 10th, 50th and 90th percentiles. Each position below is either past the ones
+    # before it or one of them (already in place), so each selection starts where the last ended
+    for i in range(n):
+        s[i] = points[i, 0]
+    lo = 0
+    for q in (0.1, 0.5, 0.9):
+        i, j = _quantile_positions(n, q)
+        if i >= lo:
+            lo = _select(s, lo, i)
+        if j >= lo:
+            lo = _select(s, lo, j)
+    out[0] = _quantile_selected(s, n, 0.5)
+    out[_S_XQ10] = _quantile_selected(s, n, 0.1)
+    out[_S_XQ90] = _quantile_selected(s, n, 0.9)
+    # y: its median
+    for i in range(n):
+        s[i] = points[i, 1]
+    i, j = _quantile_positions(n, 0.5)
+    lo = _select(s, 0, i)
+    if j >= lo:
+        _select(s, lo, j)
+    out[1] = _quantile_selected(s, n, 0.5)
+    # z: the median of its k smallest (the first k of it sorted)
+    for i in range(n):
+        s[i] = points[i, 2]
+    k = min(n, max(3, n // 10))
+    i, j = _quantile_positions(k, 0.5)
+    lo = _select(s, 0, i)
+    if j >= lo:
+        _select(s, lo, j)
+    out[2] = _quantile_selected(s, k, 0.5)
+    for c in range(3):
+        a = points[0, c]
+        lo = a
+        hi = a
+        for i in range(1, n):
+            v = points[i, c]
+            a += v
+            if v < lo:
+                lo = v
+            if v > hi:
+                hi = v
+        out[3 + c] = a / n
+        out[6 + c] = lo
+        out[9 + c] = hi
+    ur, ul = np.inf, -np.inf
+    nan_r = nan_l = False
+    for i in range(uv.shape[0]):
+        v = uv[i, 0] - disp[i]
+        w = uv[i, 0]
+        if v < ur:
+            ur = v
+        if w > ul:
+            ul = w
+        nan_r |= v != v
+        nan_l |= w != w
+    out[_S_U_RIGHT_MIN] = np.nan if nan_r or not uv.shape[0] else ur
+    out[_S_U_MAX] = np.nan if nan_l or not uv.shape[0] else ul
 
 
-def _truncated(points, cut: int, z_far: float | None, margin_m: float) -> bool:
-    """Cut by a side border, or reaching the far end of the search."""
-    if cut:
-        return True
-    if z_far is not None and float(points[:, 2].max()) > z_far - margin_m:
-        return True
-    return False
+@njit(cache=True, nogil=True)
+def _group_stats(ids, points, uv, disp, group_ids, which, points_out, uv_out, disp_out, start, count, buf,
+                 stats):
+    """Group the finite points by obstacle id and take each group's statistics.
+
+    Point ``i`` (``ids[i]``, ``points[i]``, ``uv[i]``, ``disp[i]``) goes to group ``g`` when
+    ``ids[i] == group_ids[g]`` (unique ids) and its point is finite; ``which[i]`` is ``g`` or -1.
+    Group ``g`` fills rows ``start[g]:start[g] + count[g]`` of ``points_out``, ``uv_out`` and
+    ``disp_out`` in the order of the input; ``stats[g]`` are its statistics
+    (:func:`_stats_into`; left as they are for an empty group). ``buf`` (>= len(ids),) scratch.
+    """
+    k = group_ids.shape[0]
+    for g in range(k):
+        count[g] = 0
+    for i in range(ids.shape[0]):
+        w = -1
+        if math.isfinite(points[i, 0]) and math.isfinite(points[i, 1]) and math.isfinite(points[i, 2]):
+            for g in range(k):
+                if ids[i] == group_ids[g]:
+                    w = g
+                    break
+        which[i] = w
+        if w >= 0:
+            count[w] += 1
+    a = 0
+    for g in range(k):
+        start[g] = a
+        a += count[g]
+        count[g] = 0
+    for i in range(ids.shape[0]):
+        g = which[i]
+        if g < 0:
+            continue
+        j = start[g] + count[g]
+        count[g] += 1
+        for c in range(3):
+            points_out[j, c] = points[i, c]
+        uv_out[j, 0] = uv[i, 0]
+        uv_out[j, 1] = uv[i, 1]
+        disp_out[j] = disp[i]
+    for g in range(k):
+        if count[g]:
+            a, b = start[g], start[g] + count[g]
+            _stats_into(points_out[a:b], uv_out[a:b], disp_out[a:b], buf, stats[g])
+
+
+def _point_stats(points: np.ndarray, uv: np.ndarray | None, disp: np.ndarray | None) -> np.ndarray:
+    """:func:`_stats_into` of ``points`` (n >= 1, finite) and their pixels (optional)."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    if uv is None or disp is None:
+        uv, disp = np.zeros((0, 2)), np.zeros(0)
+    out = np.empty(_N_STATS)
+    _stats_into(points, np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(disp, dtype=np.float64),
+                np.empty(points.shape[0]), out)
+    return out
 
 
 def _measure(points: np.ndarray, T: np.ndarray | None, ids: list, uv=None, disp=None, width=None,
-             z_far=None, margin_px: float = 0.0, margin_m: float = 0.0) -> _Measurement:
-    xs = np.sort(points[:, 0])
-    front = np.array([_quantile_sorted(xs, 0.5), _quantile_sorted(np.sort(points[:, 1]), 0.5),
-                      _robust_nearest(points[:, 2])])
-    cen = points.mean(axis=0)
-    lo, hi = points.min(axis=0), points.max(axis=0)
+             z_far=None, margin_px: float = 0.0, margin_m: float = 0.0, stats=None) -> _Measurement:
+    """The measurement of an obstacle's finite points (n >= 1, 3), rig frame; ``stats`` are their
+    statistics when already taken (:func:`_point_stats`)."""
+    if stats is None:
+        stats = _point_stats(points, uv, disp)
+    front, cen, lo, hi = stats[_S_FRONT], stats[_S_CENTROID], stats[_S_LO], stats[_S_HI]
+    lo0, lo2, hi0, hi2 = float(lo[0]), float(lo[2]), float(hi[0]), float(hi[2])
     if T is None:
         front_f, cen_f = front, cen
-        corners = np.array([[lo[0], lo[2]], [hi[0], hi[2]]])
+        foot_lo, foot_hi = np.array([lo0, lo2]), np.array([hi0, hi2])
         points_f = points
     else:
         R, r = T[:3, :3], T[:3, 3]
         front_f, cen_f = R @ front + r, R @ cen + r
-        c = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[2], hi[2])]) @ R.T + r
-        corners = c[:, [0, 2]]
+        c = (np.array([[lo0, 0.0, lo2], [lo0, 0.0, hi2], [hi0, 0.0, lo2], [hi0, 0.0, hi2]]) @ R.T + r).tolist()
+        foot_lo = np.array([min(c[0][0], c[1][0], c[2][0], c[3][0]), min(c[0][2], c[1][2], c[2][2], c[3][2])])
+        foot_hi = np.array([max(c[0][0], c[1][0], c[2][0], c[3][0]), max(c[0][2], c[1][2], c[2][2], c[3][2])])
         points_f = points @ R.T + r
-    cut = _cut(uv, disp, width, margin_px)
+    # cut by a side border of the stereo view: -1 the right image's left edge (the left of the
+    # view), +1 the left image's right edge, 2 both, 0 neither
+    cut = 0
+    if uv is not None and width is not None and uv.shape[0]:
+        left = float(stats[_S_U_RIGHT_MIN]) < margin_px
+        right = float(stats[_S_U_MAX]) > width - 1 - margin_px
+        cut = 2 if (left and right) else (-1 if left else (1 if right else 0))
+    # truncated: cut by a side border, or reaching the far end of the search
+    truncated = bool(cut) or (z_far is not None and hi2 > z_far - margin_m)
     return _Measurement(points=points, front_rig=front, centroid_rig=cen, bbox_min=lo, bbox_max=hi,
                         nearest=float(front[2]), front_f=front_f, centroid_f=cen_f,
-                        foot_lo=corners.min(axis=0), foot_hi=corners.max(axis=0), source_ids=list(ids),
-                        uv=uv, disp=disp,
-                        truncated=_truncated(points, cut, z_far, margin_m), points_f=points_f, cut=cut,
-                        x_q=(_quantile_sorted(xs, 0.1), _quantile_sorted(xs, 0.9)))
+                        foot_lo=foot_lo, foot_hi=foot_hi, source_ids=list(ids),
+                        uv=uv, disp=disp, truncated=truncated, points_f=points_f, cut=cut,
+                        x_q=(float(stats[_S_XQ10]), float(stats[_S_XQ90])))
 
 
 def _anchored(m: _Measurement, edge: tuple[float, float], T: np.ndarray | None) -> _Measurement:
@@ -394,7 +572,9 @@ def _anchored(m: _Measurement, edge: tuple[float, float], T: np.ndarray | None) 
     front = m.front_rig.copy()
     front[0] = x
     front_f = front if T is None else T[:3, :3] @ front + T[:3, 3]
-    return replace(m, front_rig=front, front_f=front_f, anchored=True)
+    m = copy.copy(m)  # dataclasses.replace, faster
+    m.front_rig, m.front_f, m.anchored = front, front_f, True
+    return m
 
 
 def share_in_view(points_in_rig: np.ndarray, rig, volume=None, *, margin_px: float = 0.0) -> float:
@@ -437,6 +617,22 @@ def _footprint_gap(a_lo, a_hi, b_lo, b_hi) -> float:
 
 
 # ---------------------------------------------------------------------- filter
+_EYE4 = np.eye(4)
+_EYE4.flags.writeable = False
+
+
+@functools.lru_cache(maxsize=64)
+def _transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """``F``, ``F.T`` and ``Q`` of a constant-velocity step of ``dt`` seconds with acceleration
+    noise ``q`` (m^2/s^4); read-only, cached (the steps of a stream are mostly the same)."""
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    q11, q12, q22 = dt ** 4 / 4, dt ** 3 / 2, dt ** 2
+    Q = q * np.array([[q11, 0, q12, 0], [0, q11, 0, q12], [q12, 0, q22, 0], [0, q12, 0, q22]])
+    F.flags.writeable = Q.flags.writeable = False
+    return F, F.T, Q
+
+
 class _KF:
     """Constant-velocity Kalman filter on the ground plane, state ``(x, z, vx, vz)``."""
 
@@ -447,17 +643,14 @@ class _KF:
         self.P[2, 2] = self.P[3, 3] = v_sigma ** 2
 
     def predicted(self, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = dt
-        q11, q12, q22 = dt ** 4 / 4, dt ** 3 / 2, dt ** 2
-        Q = q * np.array([[q11, 0, q12, 0], [0, q11, 0, q12], [q12, 0, q22, 0], [0, q12, 0, q22]])
-        return F @ self.x, F @ self.P @ F.T + Q
+        F, Ft, Q = _transition(dt, q)
+        return F @ self.x, F @ self.P @ Ft + Q
 
     def update(self, x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
         S = P[:2, :2] + R
         K = P[:, :2] @ np.linalg.inv(S)
         self.x = x + K @ (z - x[:2])
-        IKH = np.eye(4)
+        IKH = _EYE4.copy()
         IKH[:, :2] -= K
         self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form
 
@@ -496,8 +689,9 @@ class _TrackState:
             pts = pts[::-(-pts.shape[0] // _VIEW_POINTS)]
         self.seen_at.append((pts, self.kf.x[:2].copy()))
         self.centroid_offset = m.centroid_f - m.front_f
-        self.foot_lo = m.foot_lo - m.front_f[[0, 2]]
-        self.foot_hi = m.foot_hi - m.front_f[[0, 2]]
+        xz = m.front_f[::2]
+        self.foot_lo = m.foot_lo - xz
+        self.foot_hi = m.foot_hi - xz
 
 
 # ---------------------------------------------------------------------- tracker
@@ -553,7 +747,9 @@ class ObstacleTracker:
         """Whether measurement ``m`` alone confirms a track (``confirm_points``)."""
         return cfg.confirm_points is not None and m.points.shape[0] >= cfg.confirm_points
 
-    def _meas_cov(self, m: _Measurement, T: np.ndarray | None) -> np.ndarray:
+    def _meas_cov(self, m: _Measurement, G: np.ndarray | None) -> np.ndarray:
+        """Measurement noise of ``m``'s front point (x, z), in the filter's frame; ``G`` rotates
+        the rig's ground plane into it (``None``: the rig frame)."""
         z = max(float(m.front_rig[2]), 0.2)
         s_z = self.config.meas_sigma_m * z * z + 0.01
         s_x = self.config.meas_sigma_m * z + 0.02
@@ -561,10 +757,9 @@ class ObstacleTracker:
             s_x = 2.0 * s_x
         elif m.truncated:  # the visible part slides along the border: its lateral position says little
             s_x = max(s_x, self.config.truncated_sigma_m)
-        Rr = np.diag([s_x ** 2, s_z ** 2])
-        if T is None:
+        Rr = np.array([[s_x ** 2, 0.0], [0.0, s_z ** 2]])
+        if G is None:
             return Rr
-        G = np.array([[T[0, 0], T[0, 2]], [T[2, 0], T[2, 2]]])  # rig (x, z) -> world (x, z)
         return G @ Rr @ G.T
 
     def update(self, result: LocateResult, t_ns: int, T_world_rig: np.ndarray | None = None) -> list[Track]:
@@ -603,6 +798,8 @@ class ObstacleTracker:
                 T = self._last_T
             self._last_T = T
         T_f = T if self._frame == "world" else None  # transform into the filter's frame
+        # rig (x, z) -> the filter's (x, z)
+        G_f = None if T_f is None else np.array([[T_f[0, 0], T_f[0, 2]], [T_f[2, 0], T_f[2, 2]]])
         T_out = T  # for world coordinates in the output (may exist in rig mode too)
         self._last_t = t_ns
         self.frames += 1
@@ -616,11 +813,24 @@ class ObstacleTracker:
         width = int(result.rig.width)
         z_far = float(result.volume.z_m[1])
         edge = dict(width=width, z_far=z_far, margin_px=cfg.border_margin_px, margin_m=cfg.far_margin_m)
-        for ob in result.obstacles:
-            sel = (ids == ob.id) & np.all(np.isfinite(pts_all), axis=1)
-            if int(sel.sum()) < cfg.min_points:
-                continue
-            meas.append(_measure(pts_all[sel], T_f, [ob.id], uv_all[sel], d_all[sel], **edge))
+        if result.obstacles:
+            # the finite points of each obstacle (in their order) and their statistics, at once
+            group_of: dict = {}
+            for ob in result.obstacles:
+                group_of.setdefault(ob.id, len(group_of))
+            n_all, k = pts_all.shape[0], len(group_of)
+            p_g, uv_g, d_g = np.empty((n_all, 3)), np.empty((n_all, 2)), np.empty(n_all)
+            start, count = np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64)
+            stats = np.empty((k, _N_STATS))
+            _group_stats(ids, pts_all, uv_all, d_all, np.array(list(group_of), dtype=np.int64),
+                         np.empty(n_all, dtype=np.int64), p_g, uv_g, d_g, start, count, np.empty(n_all), stats)
+            start_l, count_l = start.tolist(), count.tolist()
+            for ob in result.obstacles:
+                g = group_of[ob.id]
+                if count_l[g] < cfg.min_points:
+                    continue
+                a, b = start_l[g], start_l[g] + count_l[g]
+                meas.append(_measure(p_g[a:b], T_f, [ob.id], uv_g[a:b], d_g[a:b], stats=stats[g], **edge))
         self._edge = edge
 
         # predict
@@ -696,7 +906,7 @@ class ObstacleTracker:
                             xp = xp + np.array([dx * T_f[0, 0], dx * T_f[2, 0], 0.0, 0.0])
                     if m.points.shape[0] >= _EDGE_MIN_POINTS:
                         tr.edge = (float(m.front_rig[0]) - m.x_q[0], m.x_q[1] - float(m.front_rig[0]))
-                Rm = self._meas_cov(m, T_f)
+                Rm = self._meas_cov(m, G_f)
                 n = m.points.shape[0]
                 partial = n < _PARTIAL_SHARE * tr.n_typical
                 if partial:
@@ -714,11 +924,11 @@ class ObstacleTracker:
                     # what the colony finds of an obstacle can be another face of it (the side
                     # of a box, deeper than its front, when the front slides out of the view):
                     # a measurement far from the prediction is trusted less, the further the less
-                    nu = m.front_f[[0, 2]] - xp[:2]
+                    nu = m.front_f[::2] - xp[:2]
                     nis = float(nu @ np.linalg.solve(Pp[:2, :2] + Rm, nu))
                     if nis > _NIS_MAX:
                         Rm = Rm * (nis / _NIS_MAX)
-                tr.kf.update(xp, Pp, m.front_f[[0, 2]], Rm)
+                tr.kf.update(xp, Pp, m.front_f[::2], Rm)
                 strong_hit = self._strong(m, cfg)
                 tr.y = 0.7 * tr.y + 0.3 * float(m.front_f[1])
                 tr._store(m)
@@ -751,7 +961,7 @@ class ObstacleTracker:
         for j, m in enumerate(meas):
             if j in m_of or j in absorbed:
                 continue
-            tr = _TrackState(self._next_uid, m, self._meas_cov(m, T_f), t_ns, cfg)
+            tr = _TrackState(self._next_uid, m, self._meas_cov(m, G_f), t_ns, cfg)
             self._next_uid += 1
             tr.seen = True
             if cfg.confirm_hits <= 1 or self._strong(m, cfg):
@@ -810,7 +1020,7 @@ class ObstacleTracker:
                      frame=self._frame or "rig", bbox_min=m.bbox_min.copy(), bbox_max=m.bbox_max.copy(),
                      n_points=int(m.points.shape[0]), age=tr.age, hits=tr.hits, misses=tr.misses,
                      first_seen_ns=tr.first_ns, last_seen_ns=tr.last_ns,
-                     obstacles=tuple(int(i) for i in m.source_ids) if tr.seen else (), truncated=bool(m.truncated),
+                     obstacles=tuple(map(int, m.source_ids)) if tr.seen else (), truncated=bool(m.truncated),
                      in_view=bool(tr.seen or tr.in_view))
 
 
