@@ -500,3 +500,42 @@ def test_group_kernel_matches_numpy_selection():
                 np.testing.assert_array_equal(stats[g], slow_stats(pts[sel], uv[sel], disp[sel]))
             else:
                 assert (stats[g] == -7.0).all()
+
+
+def slow_kf(x, P, dt, q, z, R):
+    """The obvious numpy version of the filter's step (``tracking._kf_predict``,
+    ``_kf_nis``, ``_kf_update``): prediction, normalised innovation, Joseph-form update."""
+    F = np.eye(4)
+    F[0, 2] = F[1, 3] = dt
+    q11, q12, q22 = dt ** 4 / 4, dt ** 3 / 2, dt ** 2
+    Q = q * np.array([[q11, 0, q12, 0], [0, q11, 0, q12], [q12, 0, q22, 0], [0, q12, 0, q22]])
+    xp, Pp = F @ x, F @ P @ F.T + Q
+    nu = z - xp[:2]
+    nis = float(nu @ np.linalg.solve(Pp[:2, :2] + R, nu))
+    K = Pp[:, :2] @ np.linalg.inv(Pp[:2, :2] + R)
+    IKH = np.eye(4)
+    IKH[:, :2] -= K
+    return xp, Pp, nis, xp + K @ nu, IKH @ Pp @ IKH.T + K @ R @ K.T
+
+
+def test_filter_kernels_match_numpy():
+    from quorumstereo.tracking import _kf_nis, _kf_predict, _kf_update
+    rng = np.random.default_rng(6)
+    for _ in range(200):
+        A = rng.normal(size=(4, 4)) * rng.uniform(0.01, 1.0, 4)
+        P = A @ A.T + 1e-6 * np.eye(4)
+        B = rng.normal(size=(2, 2)) * 0.05
+        R = B @ B.T + 1e-4 * np.eye(2)
+        x, z = rng.normal(size=4), rng.normal(size=2)
+        dt, q = float(rng.uniform(0.0, 0.2)), float(rng.uniform(0.1, 4.0))
+        want = slow_kf(x, P, dt, q, z, R)
+        xp, Pp = np.empty(4), np.empty((4, 4))
+        _kf_predict(x, P, dt, q, xp, Pp)
+        np.testing.assert_allclose(xp, want[0], rtol=1e-12, atol=1e-14)
+        np.testing.assert_allclose(Pp, want[1], rtol=1e-12, atol=1e-14)
+        assert _kf_nis(xp, Pp, z, R) == pytest.approx(want[2], rel=1e-10)
+        xu, Pu = np.empty(4), np.empty((4, 4))
+        _kf_update(xp, Pp, z, R, xu, Pu)
+        scale = np.abs(want[4]).max()
+        np.testing.assert_allclose(xu, want[3], rtol=1e-10, atol=1e-12 * np.abs(want[3]).max())
+        np.testing.assert_allclose(Pu, want[4], rtol=1e-9, atol=1e-12 * scale)

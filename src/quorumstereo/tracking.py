@@ -52,7 +52,6 @@ from __future__ import annotations
 
 import collections
 import copy
-import functools
 import math
 from dataclasses import dataclass, field, fields, replace
 from typing import Iterable, Sequence
@@ -617,20 +616,62 @@ def _footprint_gap(a_lo, a_hi, b_lo, b_hi) -> float:
 
 
 # ---------------------------------------------------------------------- filter
-_EYE4 = np.eye(4)
-_EYE4.flags.writeable = False
+@njit(cache=True, nogil=True)
+def _kf_predict(x, P, dt, q, x_out, P_out):
+    """The constant-velocity step of ``dt`` seconds with white-noise acceleration ``q``
+    (m^2/s^4), in closed form: ``x_out = F x``, ``P_out = F P F^T + Q``, where ``F`` adds ``dt``
+    times the velocity to the position."""
+    for i in range(2):
+        x_out[i] = x[i] + dt * x[i + 2]
+        x_out[i + 2] = x[i + 2]
+    for j in range(4):  # F P
+        for i in range(2):
+            P_out[i, j] = P[i, j] + dt * P[i + 2, j]
+            P_out[i + 2, j] = P[i + 2, j]
+    for i in range(4):  # (F P) F^T
+        for j in range(2):
+            P_out[i, j] = P_out[i, j] + dt * P_out[i, j + 2]
+    q11, q12, q22 = q * (dt ** 4 / 4), q * (dt ** 3 / 2), q * dt ** 2
+    for i in range(2):
+        P_out[i, i] += q11
+        P_out[i, i + 2] += q12
+        P_out[i + 2, i] += q12
+        P_out[i + 2, i + 2] += q22
 
 
-@functools.lru_cache(maxsize=64)
-def _transition(dt: float, q: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """``F``, ``F.T`` and ``Q`` of a constant-velocity step of ``dt`` seconds with acceleration
-    noise ``q`` (m^2/s^4); read-only, cached (the steps of a stream are mostly the same)."""
-    F = np.eye(4)
-    F[0, 2] = F[1, 3] = dt
-    q11, q12, q22 = dt ** 4 / 4, dt ** 3 / 2, dt ** 2
-    Q = q * np.array([[q11, 0, q12, 0], [0, q11, 0, q12], [q12, 0, q22, 0], [0, q12, 0, q22]])
-    F.flags.writeable = Q.flags.writeable = False
-    return F, F.T, Q
+@njit(cache=True, nogil=True)
+def _kf_update(x, P, z, R, x_out, P_out):
+    """The update with a measurement ``z`` (2,) of the position, noise ``R`` (2, 2), in closed
+    form: gain ``K = P H^T S^-1`` (``S = H P H^T + R``), ``x_out = x + K (z - H x)``,
+    ``P_out = (I - K H) P (I - K H)^T + K R K^T`` (Joseph form)."""
+    s00, s01, s10, s11 = P[0, 0] + R[0, 0], P[0, 1] + R[0, 1], P[1, 0] + R[1, 0], P[1, 1] + R[1, 1]
+    det = s00 * s11 - s01 * s10
+    i00, i01, i10, i11 = s11 / det, -s01 / det, -s10 / det, s00 / det
+    K = np.empty((4, 2))
+    for r in range(4):
+        K[r, 0] = P[r, 0] * i00 + P[r, 1] * i10
+        K[r, 1] = P[r, 0] * i01 + P[r, 1] * i11
+    y0, y1 = z[0] - x[0], z[1] - x[1]
+    for r in range(4):
+        x_out[r] = x[r] + (K[r, 0] * y0 + K[r, 1] * y1)
+    A = np.empty((4, 4))  # (I - K H) P
+    for r in range(4):
+        for c in range(4):
+            A[r, c] = P[r, c] - K[r, 0] * P[0, c] - K[r, 1] * P[1, c]
+    for r in range(4):
+        kr0 = K[r, 0] * R[0, 0] + K[r, 1] * R[1, 0]  # K R
+        kr1 = K[r, 0] * R[0, 1] + K[r, 1] * R[1, 1]
+        for c in range(4):
+            P_out[r, c] = (A[r, c] - A[r, 0] * K[c, 0] - A[r, 1] * K[c, 1]) + (kr0 * K[c, 0] + kr1 * K[c, 1])
+
+
+@njit(cache=True, nogil=True)
+def _kf_nis(x, P, z, R):
+    """Normalised innovation squared ``nu^T S^-1 nu`` of a measurement ``z`` (2,) of the
+    position with noise ``R`` (2, 2): ``nu = z - H x``, ``S = H P H^T + R``."""
+    n0, n1 = z[0] - x[0], z[1] - x[1]
+    s00, s01, s10, s11 = P[0, 0] + R[0, 0], P[0, 1] + R[0, 1], P[1, 0] + R[1, 0], P[1, 1] + R[1, 1]
+    return (n0 * (s11 * n0 - s01 * n1) + n1 * (s00 * n1 - s10 * n0)) / (s00 * s11 - s01 * s10)
 
 
 class _KF:
@@ -643,16 +684,13 @@ class _KF:
         self.P[2, 2] = self.P[3, 3] = v_sigma ** 2
 
     def predicted(self, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-        F, Ft, Q = _transition(dt, q)
-        return F @ self.x, F @ self.P @ Ft + Q
+        x, P = np.empty(4), np.empty((4, 4))
+        _kf_predict(self.x, self.P, float(dt), float(q), x, P)
+        return x, P
 
     def update(self, x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
-        S = P[:2, :2] + R
-        K = P[:, :2] @ np.linalg.inv(S)
-        self.x = x + K @ (z - x[:2])
-        IKH = _EYE4.copy()
-        IKH[:, :2] -= K
-        self.P = IKH @ P @ IKH.T + K @ R @ K.T  # Joseph form
+        self.x, self.P = np.empty(4), np.empty((4, 4))
+        _kf_update(x, P, z, R, self.x, self.P)
 
 
 class _TrackState:
@@ -747,9 +785,9 @@ class ObstacleTracker:
         """Whether measurement ``m`` alone confirms a track (``confirm_points``)."""
         return cfg.confirm_points is not None and m.points.shape[0] >= cfg.confirm_points
 
-    def _meas_cov(self, m: _Measurement, G: np.ndarray | None) -> np.ndarray:
-        """Measurement noise of ``m``'s front point (x, z), in the filter's frame; ``G`` rotates
-        the rig's ground plane into it (``None``: the rig frame)."""
+    def _meas_cov(self, m: _Measurement, G: tuple | None) -> np.ndarray:
+        """Measurement noise of ``m``'s front point (x, z), in the filter's frame; ``G``
+        (``g00, g01, g10, g11``) rotates the rig's ground plane into it (``None``: the rig frame)."""
         z = max(float(m.front_rig[2]), 0.2)
         s_z = self.config.meas_sigma_m * z * z + 0.01
         s_x = self.config.meas_sigma_m * z + 0.02
@@ -757,10 +795,12 @@ class ObstacleTracker:
             s_x = 2.0 * s_x
         elif m.truncated:  # the visible part slides along the border: its lateral position says little
             s_x = max(s_x, self.config.truncated_sigma_m)
-        Rr = np.array([[s_x ** 2, 0.0], [0.0, s_z ** 2]])
+        vx, vz = s_x ** 2, s_z ** 2
         if G is None:
-            return Rr
-        return G @ Rr @ G.T
+            return np.array([[vx, 0.0], [0.0, vz]])
+        g00, g01, g10, g11 = G  # G diag(vx, vz) G^T
+        a0, a1, b0, b1 = g00 * vx, g01 * vz, g10 * vx, g11 * vz
+        return np.array([[a0 * g00 + a1 * g01, a0 * g10 + a1 * g11], [b0 * g00 + b1 * g01, b0 * g10 + b1 * g11]])
 
     def update(self, result: LocateResult, t_ns: int, T_world_rig: np.ndarray | None = None) -> list[Track]:
         """Take the next frame's obstacles; returns the reported tracks (confirmed and lost).
@@ -789,7 +829,7 @@ class ObstacleTracker:
         T = None
         if T_world_rig is not None:
             T = np.asarray(T_world_rig, dtype=np.float64)
-            if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+            if T.shape != (4, 4) or not np.isfinite(T).all():
                 raise ValueError(f"T_world_rig must be a finite (4, 4) matrix, got shape {T.shape}")
         if self._frame is None:
             self._frame = "world" if T is not None else "rig"
@@ -799,7 +839,7 @@ class ObstacleTracker:
             self._last_T = T
         T_f = T if self._frame == "world" else None  # transform into the filter's frame
         # rig (x, z) -> the filter's (x, z)
-        G_f = None if T_f is None else np.array([[T_f[0, 0], T_f[0, 2]], [T_f[2, 0], T_f[2, 2]]])
+        G_f = None if T_f is None else (float(T_f[0, 0]), float(T_f[0, 2]), float(T_f[2, 0]), float(T_f[2, 2]))
         T_out = T  # for world coordinates in the output (may exist in rig mode too)
         self._last_t = t_ns
         self.frames += 1
@@ -924,8 +964,7 @@ class ObstacleTracker:
                     # what the colony finds of an obstacle can be another face of it (the side
                     # of a box, deeper than its front, when the front slides out of the view):
                     # a measurement far from the prediction is trusted less, the further the less
-                    nu = m.front_f[::2] - xp[:2]
-                    nis = float(nu @ np.linalg.solve(Pp[:2, :2] + Rm, nu))
+                    nis = _kf_nis(xp, Pp, m.front_f[::2], Rm)
                     if nis > _NIS_MAX:
                         Rm = Rm * (nis / _NIS_MAX)
                 tr.kf.update(xp, Pp, m.front_f[::2], Rm)
