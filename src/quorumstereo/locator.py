@@ -15,7 +15,7 @@ from .colony import EngineBuffers, EngineParams, carry_over_seeds, gather_report
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .obstacles import group_obstacles
-from .preprocess import build_pyramid, prepare_pair
+from .preprocess import checked_pair, grey_pyramid, to_grey
 from .result import LocateResult, SearchVolume
 from .rig import StereoRig
 
@@ -164,6 +164,7 @@ class Locator:
         self._params = None
         self._volume = None
         self._dv = None if self.config.vertical_offset_px == "auto" else int(self.config.vertical_offset_px)
+        self._pyr: tuple[list, list] = ([], [])  # the pyramids' arrays, reused frame after frame
         self.reset()
 
     def _prepare(self, rig: StereoRig):
@@ -239,8 +240,7 @@ class Locator:
 
     def _run(self, left: np.ndarray, right: np.ndarray, seeds, frame_seed: int | None = None) -> LocateResult:
         t0 = time.perf_counter()
-        gl, gr, rig = prepare_pair(left, right, self.rig, resize=self.resize)
-        t1 = time.perf_counter()
+        il, ir, rig = checked_pair(left, right, self.rig, resize=self.resize)
         params, volume, buf = self._prepare(rig)
         cfg = self.config
         if frame_seed is not None:  # a frame of a stream: some immigrants watch where obstacles enter
@@ -248,15 +248,19 @@ class Locator:
                                      iterations=int(cfg.iterations if cfg.stream_iterations is None
                                                     else cfg.stream_iterations))
         if cfg.engine == "bacteria":
-            pl = build_pyramid(gl, params.levels)
-            pr = build_pyramid(gr, params.levels)
-            t2 = time.perf_counter()
+            # grey and pyramid in one pass over each image, into the arrays of the last frame
+            pl = grey_pyramid(il, params.levels, name="left image", out=self._pyr[0])
+            pr = grey_pyramid(ir, params.levels, name="right image", out=self._pyr[1])
+            gl, gr = pl[0], pr[0]
+            t1 = time.perf_counter()  # preprocess: checks, grey and pyramid
             if self._dv is None:  # vertical_offset_px="auto": measured on the first frame
                 run_colony(pl, pr, params, buf, seeds)
                 self._dv = estimate_vertical_offset(gl, gr, buf, params, max_offset_px=cfg.max_vertical_offset_px)
             run_colony(pl, pr, params._replace(dv=self._dv), buf, seeds)
         else:
-            t2 = time.perf_counter()
+            gl = il if il.ndim == 2 else to_grey(il, name="left image")
+            gr = ir if ir.ndim == 2 else to_grey(ir, name="right image")
+            t1 = time.perf_counter()
             if self._dv is None:
                 run_scan(gl, gr, params, buf)
                 self._dv = estimate_vertical_offset(gl, gr, buf, params, max_offset_px=cfg.max_vertical_offset_px)
@@ -269,7 +273,7 @@ class Locator:
             points, uv, fit, mount_height_m=rig.mount_height_m, floor_tolerance_m=cfg.floor_tolerance_m,
             link_radius_m=cfg.link_radius_m, min_points=cfg.min_obstacle_points)
         t4 = time.perf_counter()
-        timing = {"preprocess": 1e3 * (t1 - t0), "pyramid": 1e3 * (t2 - t1), "search": 1e3 * (t3 - t2),
+        timing = {"preprocess": 1e3 * (t1 - t0), "search": 1e3 * (t3 - t1),
                   "obstacles": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}
         stats = stats_dict(buf.stats)
         stats["points"] = int(points.shape[0])

@@ -1,6 +1,14 @@
 """Preprocessing: reading images, grey conversion, size checks and the image pyramid.
 
 Images are what ``cv2.imread`` returns: ``(H, W)`` uint8 grey or ``(H, W, 3)`` uint8 BGR.
+
+Grey is OpenCV's ``COLOR_BGR2GRAY`` (ITU-R BT.601 weights in 15-bit fixed point:
+``(3735 B + 19235 G + 9798 R + 2**14) >> 15``), and each pyramid level is the 2x2 mean of the
+one below, rounded half up (``cv2.INTER_AREA`` at exactly half size). :func:`grey_pyramid`
+computes both in one pass over a colour image (a compiled kernel,
+:func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and the levels are made
+from rows still in the cache. Its output is bit for bit what :func:`to_grey` and
+:func:`build_pyramid` give (``test_grey_pyramid_matches_opencv``).
 """
 
 from __future__ import annotations
@@ -10,10 +18,12 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+from numba import njit
 
 from .rig import StereoRig
 
-__all__ = ["ImageError", "read_image", "to_grey", "prepare_pair", "build_pyramid"]
+__all__ = ["ImageError", "read_image", "to_grey", "prepare_pair", "build_pyramid", "grey_pyramid",
+           "checked_pair"]
 
 
 class ImageError(ValueError):
@@ -68,6 +78,22 @@ def to_grey(image: np.ndarray, *, name: str = "image") -> np.ndarray:
     return np.ascontiguousarray(a)
 
 
+def _pair_rig(left_shape, right_shape, rig: StereoRig, resize: bool) -> StereoRig:
+    """The size checks of a pair of ``(H, W)`` shapes; the rig that fits them."""
+    if left_shape != right_shape:
+        raise ImageError(f"left and right images differ in size: {left_shape[1]}x{left_shape[0]} "
+                         f"vs {right_shape[1]}x{right_shape[0]}")
+    h, w = left_shape
+    if (w, h) != (rig.width, rig.height):
+        if not resize:
+            raise ImageError(f"images are {w}x{h} but the calibration is for {rig.width}x{rig.height} "
+                             "(pass resize=True / --resize to scale the intrinsics)")
+        rig = rig.scaled(w, h)
+    if min(h, w) < 16:
+        raise ImageError(f"images are too small ({w}x{h})")
+    return rig
+
+
 def prepare_pair(left: np.ndarray, right: np.ndarray, rig: StereoRig, *,
                  resize: bool = False) -> tuple[np.ndarray, np.ndarray, StereoRig]:
     """Grey, size-checked images and the rig that fits them.
@@ -90,18 +116,7 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, rig: StereoRig, *,
     """
     gl = to_grey(left, name="left image")
     gr = to_grey(right, name="right image")
-    if gl.shape != gr.shape:
-        raise ImageError(f"left and right images differ in size: {gl.shape[1]}x{gl.shape[0]} "
-                         f"vs {gr.shape[1]}x{gr.shape[0]}")
-    h, w = gl.shape
-    if (w, h) != (rig.width, rig.height):
-        if not resize:
-            raise ImageError(f"images are {w}x{h} but the calibration is for {rig.width}x{rig.height} "
-                             "(pass resize=True / --resize to scale the intrinsics)")
-        rig = rig.scaled(w, h)
-    if min(h, w) < 16:
-        raise ImageError(f"images are too small ({w}x{h})")
-    return gl, gr, rig
+    return gl, gr, _pair_rig(gl.shape, gr.shape, rig, resize)
 
 
 def build_pyramid(grey: np.ndarray, levels: int) -> list[np.ndarray]:
@@ -117,4 +132,124 @@ def build_pyramid(grey: np.ndarray, levels: int) -> list[np.ndarray]:
             raise ImageError(f"image too small for {levels} pyramid levels ({grey.shape[1]}x{grey.shape[0]})")
         # an even-sized input takes OpenCV's fast 2x2 averaging path
         pyr.append(cv2.resize(g[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA))
+    return pyr
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _grey_row(src, dst, n):
+    """``dst[:n]`` = grey of the ``n`` BGR pixels of the flat row ``src`` (OpenCV's weights)."""
+    for i in range(n):
+        dst[i] = np.uint8((np.int32(src[3 * i]) * 3735 + np.int32(src[3 * i + 1]) * 19235
+                           + np.int32(src[3 * i + 2]) * 9798 + 16384) >> 15)
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _half_row(a, b, out, n):
+    """``out[:n]``: 2x2 means, rounded half up, of the rows ``a`` and ``b`` (length >= 2 n)."""
+    for x in range(n):
+        out[x] = np.uint8((np.int32(a[2 * x]) + a[2 * x + 1] + b[2 * x] + b[2 * x + 1] + 2) >> 2)
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _halve_rows(levels, k, y):
+    """Row ``y`` of level ``k`` was just written: make the rows of the levels above it that
+    it completes (a level with no rows is where the pyramid ends)."""
+    while k + 1 < len(levels) and y & 1:
+        up = levels[k + 1]
+        y1 = y >> 1
+        if y1 >= up.shape[0]:
+            return
+        _half_row(levels[k][y - 1], levels[k][y], up[y1], up.shape[1])
+        k += 1
+        y = y1
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _grey_pyramid_bgr(bgr, levels):
+    """Grey of the C-contiguous ``(H, W, 3)`` uint8 ``bgr`` into ``levels[0]`` ``(H, W)``, and
+    each ``levels[k]`` ``(H >> k, W >> k)`` the 2x2 means of ``levels[k - 1]``, in one pass."""
+    g0 = levels[0]
+    H, W = g0.shape
+    for y in range(H):
+        _grey_row(bgr[y].reshape(-1), g0[y], W)
+        _halve_rows(levels, 0, y)
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _pyramid_grey(levels):
+    """Levels ``1..`` of ``levels`` from ``levels[0]`` (grey), as :func:`_grey_pyramid_bgr`."""
+    for y in range(levels[0].shape[0]):
+        _halve_rows(levels, 0, y)
+
+
+def _fast_bgr(a: np.ndarray) -> bool:
+    return a.dtype == np.uint8 and a.ndim == 3 and a.shape[2] == 3 and a.size > 0
+
+
+def checked_pair(left: np.ndarray, right: np.ndarray, rig: StereoRig, *,
+                 resize: bool = False) -> tuple[np.ndarray, np.ndarray, StereoRig]:
+    """The checks of :func:`prepare_pair` without converting a colour pair yet.
+
+    Returns the two images ready for :func:`grey_pyramid` (a ``(H, W, 3)`` uint8 BGR image as
+    it is, anything else converted by :func:`to_grey`) and the rig that fits them.
+    """
+    a, b = np.asarray(left), np.asarray(right)
+    a = a if _fast_bgr(a) else to_grey(a, name="left image")
+    b = b if _fast_bgr(b) else to_grey(b, name="right image")
+    return a, b, _pair_rig(a.shape[:2], b.shape[:2], rig, resize)
+
+
+def grey_pyramid(image: np.ndarray, levels: int, *, name: str = "image",
+                 out: list[np.ndarray] | None = None) -> list[np.ndarray]:
+    """Grey conversion and pyramid of one image: :func:`to_grey` then :func:`build_pyramid`,
+    bit for bit, in one pass over a colour image.
+
+    Parameters
+    ----------
+    image : (H, W) or (H, W, 3) uint8 ndarray
+        As ``cv2.imread`` returns it (other types go through :func:`to_grey`).
+    levels : int
+        Levels above full resolution.
+    name : str, keyword-only
+        What the image is called in an error message.
+    out : list, optional
+        The caller's arrays to write into, kept from call to call (start with an empty list):
+        a stream reuses them frame after frame. Refilled in place with new arrays when their
+        shapes do not fit. The returned list holds them, except that for a grey ``image`` its
+        first item is ``image`` itself (``out[0]`` is then left alone).
+
+    Returns
+    -------
+    list of ``levels + 1`` uint8 ndarray
+        ``(H >> k, W >> k)`` each; for a grey ``image`` the first is ``image`` itself (made
+        contiguous).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> bgr = np.random.default_rng(0).integers(0, 256, (64, 80, 3), dtype=np.uint8)
+    >>> [level.shape for level in grey_pyramid(bgr, 2)]
+    [(64, 80), (32, 40), (16, 20)]
+    """
+    a = np.asarray(image)
+    fast = _fast_bgr(a)
+    if not fast:
+        a = to_grey(a, name=name)
+    shapes = [a.shape[:2]]
+    for _ in range(int(levels)):
+        h, w = shapes[-1][0] // 2, shapes[-1][1] // 2
+        if h < 8 or w < 8:
+            raise ImageError(f"image too small for {levels} pyramid levels ({a.shape[1]}x{a.shape[0]})")
+        shapes.append((h, w))
+    if out is None:
+        out = []
+    if len(out) != len(shapes) or any(o.shape != sh for o, sh in zip(out, shapes)):
+        out[:] = [np.empty(sh, np.uint8) for sh in shapes]
+    if fast:
+        _grey_pyramid_bgr(np.ascontiguousarray(a), tuple(out))
+        return list(out)
+    if not a.flags.writeable:  # the kernel takes the levels as one tuple of one array type
+        a = a.copy()
+    pyr = [a] + out[1:]
+    _pyramid_grey(tuple(pyr))
     return pyr
