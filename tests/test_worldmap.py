@@ -293,7 +293,8 @@ def _clear_rays_numpy(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_
     return cleared
 
 
-def test_clear_rays_kernel_matches_the_numpy_version():
+@pytest.mark.parametrize("chunk", [1, 7, 64])
+def test_clear_rays_kernel_matches_the_numpy_version(chunk):
     from quorumstereo.worldmap import _clear_rays
 
     rng = np.random.default_rng(3)
@@ -302,10 +303,142 @@ def test_clear_rays_kernel_matches_the_numpy_version():
         top = np.zeros((n, n), np.float32)
         top[rng.integers(0, n, 300), rng.integers(0, n, 300)] = rng.uniform(0.0, 1.0, 300).astype(np.float32)
         xz = np.column_stack([rng.uniform(-4.0, 4.0, 200), rng.uniform(-1.0, 7.0, 200)])
+        xz[0] = (0.3, 0.2)  # a point straight below the camera: a ray of length 0
         height = rng.uniform(-0.1, 1.5, 200)
         args = (xz, height, 0.3, 0.2, 0.5, -3.0, -2.0, res, 0.15 * trial)
         got = np.zeros((n, n), bool)
-        _clear_rays(*args, top, got)
+        _clear_rays(*args, top, got, np.empty((3, chunk)))
         want = _clear_rays_numpy(*args, top)
         np.testing.assert_array_equal(got, want)
         assert want.sum() > 50  # rays cross the map: the comparison is not vacuous
+
+
+def _update_numpy(m, result, T_world_rig, t_ns=None):
+    """The slow, obvious ``LocalObstacleMap.update`` (whole-grid numpy, ``_clear_rays_numpy``)
+    on the map ``m``; returns how many cells the rays cleared and how many missed."""
+    cfg = m.config
+    T = np.asarray(T_world_rig, dtype=np.float64)
+    h_cam = m.mount_height_m if m.mount_height_m is not None else result.rig.mount_height_m
+    floor_y = T[1, 3] - h_cam
+    cam = T[:3, 3]
+    m._recentre(cam[0], cam[2])
+    factor = cfg.decay_per_frame
+    if t_ns is not None and m._last_t is not None and t_ns > m._last_t:
+        factor *= 0.5 ** ((t_ns - m._last_t) * 1e-9 / cfg.half_life_s)
+    if t_ns is not None:
+        m._last_t = int(t_ns)
+    if factor != 1.0:
+        m.evidence *= np.float32(factor)
+    m.frames += 1
+    pts = np.asarray(result.points, dtype=np.float64)
+    finite = np.all(np.isfinite(pts), axis=1)
+    pts = pts[finite]
+    obstacle = np.asarray(result.obstacle)[finite] >= 0
+    pw = points_to_world(pts, T)
+    height = pw[:, 1] - floor_y
+    xz = pw[:, [0, 2]]
+    hit = np.zeros((m.n, m.n), bool)
+    if obstacle.any():
+        ix, iz, ok = m._cells(xz[obstacle])
+        ix, iz, h = ix[ok], iz[ok], height[obstacle][ok]
+        np.add.at(m.evidence, (iz, ix), np.float32(cfg.hit_weight))
+        np.maximum.at(m.top_m, (iz, ix), h.astype(np.float32))
+        hit[iz, ix] = True
+    np.minimum(m.evidence, np.float32(cfg.max_evidence), out=m.evidence)
+    cleared = np.zeros((m.n, m.n), bool)
+    if pts.shape[0]:
+        cleared = _clear_rays_numpy(xz, height, float(cam[0]), float(cam[2]), float(h_cam), float(m.origin[0]),
+                                    float(m.origin[1]), float(cfg.resolution_m), float(cfg.clear_margin_m), m.top_m)
+        cleared &= ~hit
+        m.evidence[cleared] *= np.float32(cfg.free_factor)
+    cand = (m.evidence >= 0.5 * cfg.occupied_threshold) & ~hit & ~cleared
+    n_miss = 0
+    if cand.any():
+        iz, ix = np.nonzero(cand)
+        xs, zs = m.cell_centres()
+        cw = np.stack([xs[ix], floor_y + 0.5 * m.top_m[iz, ix], zs[iz]], axis=1)
+        cr = (cw - T[:3, 3]) @ T[:3, :3]
+        rig = result.rig
+        z_lo, z_hi = result.volume.z_m
+        with np.errstate(divide="ignore", invalid="ignore"):
+            uv, _ = rig.project(cr)
+            ur = rig.project_right(cr)
+        b = cfg.border_margin_px
+        inview = (cr[:, 2] > z_lo) & (cr[:, 2] < z_hi - cfg.resolution_m) & rig.in_view(uv, b) & rig.in_view(ur, b)
+        if result.volume.x_m is not None:
+            inview &= (cr[:, 0] > result.volume.x_m[0]) & (cr[:, 0] < result.volume.x_m[1])
+        if inview.any() and pts.shape[0]:
+            sel_i = np.flatnonzero(inview)
+            c = cr[sel_i]
+            half = 0.5 * cfg.resolution_m
+            zc = np.maximum(c[:, 2], 1e-3)
+            u0 = rig.fx * (c[:, 0] - half + 0.5 * rig.baseline_m) / zc + rig.cx0
+            u1 = rig.fx * (c[:, 0] + half + 0.5 * rig.baseline_m) / zc + rig.cx0
+            y_top = c[:, 1] + 0.5 * m.top_m[iz[sel_i], ix[sel_i]]
+            y_bot = c[:, 1] - 0.5 * m.top_m[iz[sel_i], ix[sel_i]]
+            v0 = rig.cy0 - rig.fy * y_top / zc
+            v1 = rig.cy0 - rig.fy * y_bot / zc
+            puv = np.asarray(result.uv, dtype=np.float64)[finite]
+            pz = pts[:, 2]
+            hidden = ((puv[None, :, 0] >= u0[:, None] - 2) & (puv[None, :, 0] <= u1[:, None] + 2)
+                      & (puv[None, :, 1] >= v0[:, None] - 2) & (puv[None, :, 1] <= v1[:, None] + 2)
+                      & (pz[None, :] < zc[:, None] - 1.5 * cfg.resolution_m)).any(axis=1)
+            inview[sel_i[hidden]] = False
+        m.evidence[iz[inview], ix[inview]] *= np.float32(cfg.miss_factor)
+        n_miss = int(inview.sum())
+    m.top_m[m.evidence < 0.05] = 0.0
+    return int(cleared.sum()), n_miss
+
+
+@pytest.mark.parametrize("cfg, x_limits", [
+    (MapConfig(), True),
+    # a small map (its candidate list overflows), a threshold float32 rounds, no margins, no time
+    (MapConfig(size_m=4.0, occupied_threshold=0.7, clear_margin_m=0.0, border_margin_px=0.0, miss_factor=0.6), False),
+])
+def test_map_update_matches_the_numpy_version(cfg, x_limits):
+    """The kernels of ``update`` against the whole-grid numpy version, bit for bit, after every
+    frame of a robot that drives, turns and jumps past boxes that come and go; some points are
+    not finite and a block of cells is made occupied behind the map's back."""
+    from dataclasses import replace as dc_replace
+
+    from quorumstereo.result import SearchVolume
+
+    rng = np.random.default_rng(11)
+    fast, slow = LocalObstacleMap(cfg), LocalObstacleMap(cfg)
+    x, z, yaw = 0.0, 0.0, 0.0
+    n_miss = n_cleared = 0
+    for k in range(40):
+        boxes = [scene_points(rng, bx, box_z=bz, n_box=int(rng.integers(20, 120)), n_wall=int(rng.integers(0, 250)),
+                              n_floor=int(rng.integers(0, 120)))
+                 for bx, bz in rng.uniform([-0.8, 0.8], [0.8, 2.6], (int(rng.integers(0, 3)), 2))]
+        pts = np.vstack(boxes + [np.zeros((0, 3))])
+        res = fake_result(pts)
+        if k % 5 == 2 and len(res):  # rows that are not finite
+            bad = rng.random(len(res)) < 0.1
+            p, uv = res.points.copy(), res.uv.copy()
+            p[bad, int(rng.integers(0, 3))] = rng.choice([np.nan, np.inf, -np.inf])
+            uv[bad] = np.nan
+            res = dc_replace(res, points=p, uv=uv)
+        if not x_limits:
+            res = dc_replace(res, volume=SearchVolume(x_m=None, y_m=None, z_m=res.volume.z_m))
+        x, z, yaw = x + 0.05 * math.sin(yaw), z + 0.05 * math.cos(yaw), yaw + rng.uniform(-0.1, 0.1)
+        if k == 25:
+            x += 3.0  # a jump: the map scrolls
+        T = pose_matrix(x, z, yaw)
+        t_ns = None if (k % 7 == 3 or not x_limits) else k * 33_333_333
+        if k == 30:  # occupied cells in front of the robot, nothing there: many candidates
+            c = fast.n // 2
+            for m in (fast, slow):  # some right at the threshold (a candidate: numpy compares in float32)
+                m.evidence[c:c + 14, c - 15:c + 15] = 2.0
+                m.evidence[c + 12:c + 14, c - 15:c + 15] = np.float32(0.5 * cfg.occupied_threshold)
+        fast.update(res, T, t_ns)
+        cleared, missed = _update_numpy(slow, res, T, t_ns)
+        for got, want in ((fast.evidence, slow.evidence), (fast.top_m, slow.top_m)):
+            np.testing.assert_array_equal(got.view(np.uint32), want.view(np.uint32), err_msg=f"frame {k}")
+        np.testing.assert_array_equal(fast.origin, slow.origin)
+        assert fast.frames == slow.frames and fast._last_t == slow._last_t
+        n_cleared += cleared
+        n_miss += missed
+    # not vacuous: misses, clearing, a candidate list that overflowed its first room
+    assert n_miss > 20 and n_cleared > 20
+    assert fast._cand.shape[0] > 4 * fast.n

@@ -533,17 +533,30 @@ class MapConfig:
         return replace(self, **changes)
 
 
+#: Samples of a viewing ray that :func:`_clear_rays` computes at a time (the columns of its scratch).
+_RAY_CHUNK = 64
+
+
 @njit(cache=True, nogil=True)
-def _clear_rays(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cleared):
+def _clear_rays(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cleared, scratch):
     """Mark in ``cleared`` ``(n, n)`` the cells a viewing ray passes under the top of.
 
     Each ray runs from the camera ``(cam_x, cam_z)`` at height ``h_cam`` above the floor to a
     point ``xz[k]`` (world ``x``, ``z``) at ``height[k]``, sampled every half cell up to
     ``margin`` before the point; a sample clears its cell when it passes below the cell's top
     ``top_m`` plus 5 cm (a ray over a low obstacle does not clear it). ``(ox, oz)``: the world
-    corner of cell ``(0, 0)``, ``res`` the cell size.
+    corner of cell ``(0, 0)``, ``res`` the cell size. ``scratch`` is a ``(3, C)`` float64
+    work array: the samples of a ray are taken ``C`` at a time, their cells and heights first
+    (a loop the compiler vectorises), then the test against ``top_m``.
+
+    Sample ``s`` of ray ``k`` is at the fraction ``f = s * step / max(length, 1e-9)`` of
+    the ray (``step = res / 2``, ``length`` its ground length), for ``s = 1, 2, ...`` up to
+    the longest ray's ``ceil(length / step)`` while ``f * length <= length - margin``;
+    ``f * length`` grows with ``s``, so the last sample is found first and the loop over the
+    samples has no exit test.
     """
     n = cleared.shape[0]
+    chunk = scratch.shape[1]
     step = 0.5 * res
     longest = step
     for k in range(xz.shape[0]):
@@ -553,16 +566,207 @@ def _clear_rays(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cle
     for k in range(xz.shape[0]):
         dx = xz[k, 0] - cam_x
         dz = xz[k, 1] - cam_z
+        dh = height[k] - h_cam
         length = math.hypot(dx, dz)
         den = max(length, 1e-9)
-        for s in range(1, n_s + 1):
-            f = (s * step) / den
-            if f * length > length - margin:
-                break
-            ix = int(math.floor((cam_x + f * dx - ox) / res))
-            iz = int(math.floor((cam_z + f * dz - oz) / res))
-            if 0 <= ix < n and 0 <= iz < n and h_cam + f * (height[k] - h_cam) <= np.float32(top_m[iz, ix] + slack):
-                cleared[iz, ix] = True
+        lim = length - margin
+        # the last sample: a guess, then exactly (the samples up to it are the ones with f * length <= lim)
+        last = int(min(float(n_s), max(0.0, math.floor(lim / step))))
+        while last < n_s and not ((last + 1) * step) / den * length > lim:
+            last += 1
+        while last > 0 and ((last * step) / den) * length > lim:
+            last -= 1
+        for s0 in range(1, last + 1, chunk):
+            cnt = min(chunk, last + 1 - s0)
+            for i in range(cnt):
+                f = ((s0 + i) * step) / den
+                scratch[0, i] = math.floor((cam_x + f * dx - ox) / res)
+                scratch[1, i] = math.floor((cam_z + f * dz - oz) / res)
+                scratch[2, i] = h_cam + f * dh
+            for i in range(cnt):
+                cx = scratch[0, i]
+                cz = scratch[1, i]
+                if 0 <= cx < n and 0 <= cz < n:
+                    ix = int(cx)
+                    iz = int(cz)
+                    if scratch[2, i] <= np.float32(top_m[iz, ix] + slack):
+                        cleared[iz, ix] = True
+
+
+@njit(cache=True, nogil=True)
+def _finite_rows(a, finite):
+    """``finite[k]``: whether row ``k`` of ``a`` (2D) is all finite; returns how many rows are."""
+    count = 0
+    for k in range(a.shape[0]):
+        ok = True
+        for j in range(a.shape[1]):
+            ok = ok and math.isfinite(a[k, j])
+        finite[k] = ok
+        count += ok
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _put_candidate(k, iz, ix, floor_y, ox, oz, res, top_m, cand, cw):
+    """Row ``k`` of the miss candidates: cell ``iz * n + ix`` and the world point at its centre,
+    half way up what it held (world ``x``, ``y``, ``z``)."""
+    cand[k] = iz * top_m.shape[1] + ix
+    cw[k, 0] = ox + (ix + 0.5) * res
+    cw[k, 1] = floor_y + np.float32(0.5) * top_m[iz, ix]
+    cw[k, 2] = oz + (iz + 0.5) * res
+
+
+@njit(cache=True, nogil=True)
+def _add_points(pw, obstacle, floor_y, cam_x, cam_z, h_cam, ox, oz, res, margin, fade, hit_weight, max_evidence,
+                free_factor, miss_threshold, keep_top, evidence, top_m, hit, cleared, xz, height, ray_scratch,
+                cand, cw):
+    """A frame's points into the grid: fading, hits, cap, ray clearing, and the miss candidates.
+
+    In order: ``evidence *= fade``; each obstacle point adds ``hit_weight`` to its cell and
+    raises the cell's ``top_m`` to its height; evidence is capped at ``max_evidence``; the
+    cells a ray clears (:func:`_clear_rays`) that got no point are multiplied by
+    ``free_factor``. A cell neither hit nor cleared whose evidence reaches ``miss_threshold``
+    is a miss candidate: its flat index and world centre (:func:`_put_candidate`) go into
+    ``cand`` and ``cw`` while they have room, in row-major order. Every other cell's ``top_m``
+    is reset to 0 where its evidence is below ``keep_top`` (the candidates' is, after their
+    misses, by :func:`_apply_misses`). The float32 arithmetic is numpy's: ``fade`` to
+    ``keep_top`` are float32 (the comparisons too).
+
+    Parameters
+    ----------
+    pw : (N, 3) float64 ndarray
+        The frame's points in the world frame.
+    obstacle : (N,) int ndarray
+        The points' obstacle ids (an obstacle point has one ``>= 0``).
+    floor_y, cam_x, cam_z, h_cam : float
+        World height of the floor, world ``(x, z)`` of the camera, its height above the floor.
+    ox, oz, res : float
+        World corner of cell ``(0, 0)`` and cell side.
+    margin : float
+        ``clear_margin_m``.
+    fade, hit_weight, max_evidence, free_factor, miss_threshold, keep_top : float32
+    evidence, top_m : (n, n) float32 ndarray
+        The map, updated in place.
+    hit, cleared : (n, n) bool ndarray
+        Out: the cells that got a point, and those a ray passed under the top of.
+    xz : (M >= N, 2) float64 ndarray, height : (M,) float64 ndarray
+        Out: the points' world ``(x, z)`` and heights above the floor.
+    ray_scratch : (3, C) float64 ndarray
+        Scratch of :func:`_clear_rays`.
+    cand : (K,) int64 ndarray, cw : (K, 3) float64 ndarray
+        Out: the first ``K`` miss candidates.
+
+    Returns
+    -------
+    int
+        The number of miss candidates (more than ``K``: list them with :func:`_list_candidates`).
+    """
+    n = evidence.shape[0]
+    for iz in range(n):
+        for ix in range(n):
+            evidence[iz, ix] *= fade
+            hit[iz, ix] = False
+            cleared[iz, ix] = False
+    m = pw.shape[0]
+    for k in range(m):
+        xz[k, 0] = pw[k, 0]
+        xz[k, 1] = pw[k, 2]
+        height[k] = pw[k, 1] - floor_y
+        if obstacle[k] >= 0:
+            cx = math.floor((pw[k, 0] - ox) / res)
+            cz = math.floor((pw[k, 2] - oz) / res)
+            if 0 <= cx < n and 0 <= cz < n:
+                ix, iz = int(cx), int(cz)
+                evidence[iz, ix] += hit_weight
+                h = np.float32(height[k])
+                t = top_m[iz, ix]
+                if t == t and not t > h:  # as np.maximum: NaN stays, a tie takes the new value
+                    top_m[iz, ix] = h
+                hit[iz, ix] = True
+    if m:
+        _clear_rays(xz[:m], height[:m], cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cleared, ray_scratch)
+    count = 0
+    for iz in range(n):
+        row = 0
+        for ix in range(n):  # no branches: vectorised
+            e = evidence[iz, ix]
+            e = max_evidence if e > max_evidence else e
+            free = cleared[iz, ix] and not hit[iz, ix]
+            is_cand = not hit[iz, ix] and not cleared[iz, ix] and e >= miss_threshold
+            e = e * free_factor if free else e
+            evidence[iz, ix] = e
+            top_m[iz, ix] = np.float32(0.0) if e < keep_top and not is_cand else top_m[iz, ix]
+            row += is_cand
+        if row:
+            for ix in range(n):
+                if not hit[iz, ix] and not cleared[iz, ix] and evidence[iz, ix] >= miss_threshold:
+                    if count < cand.shape[0]:
+                        _put_candidate(count, iz, ix, floor_y, ox, oz, res, top_m, cand, cw)
+                    count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _list_candidates(evidence, hit, cleared, miss_threshold, floor_y, ox, oz, res, top_m, cand, cw):
+    """All the miss candidates :func:`_add_points` counted, after it (``cand`` and ``cw`` have room)."""
+    n = evidence.shape[0]
+    count = 0
+    for iz in range(n):
+        for ix in range(n):
+            if not hit[iz, ix] and not cleared[iz, ix] and evidence[iz, ix] >= miss_threshold:
+                _put_candidate(count, iz, ix, floor_y, ox, oz, res, top_m, cand, cw)
+                count += 1
+    return count
+
+
+@njit(cache=True, nogil=True)
+def _apply_misses(cand, cr, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1, half_b,
+                  u_max, v_max, border, half, hide_dz, miss_factor, keep_top, evidence, top_m):
+    """Fade the miss candidates in view and not hidden; then reset their ``top_m`` if faint.
+
+    Candidate ``k`` is cell ``cand[k]`` (flat index), ``cr[k]`` its :func:`_put_candidate`
+    point in the rig frame. It is in view when ``z_lo < z < z_hi``, ``x_lo < x < x_hi`` (if
+    ``use_x``) and it projects (:meth:`~quorumstereo.rig.StereoRig.project` and
+    :meth:`~quorumstereo.rig.StereoRig.project_right`; ``half_b`` is half the baseline) at
+    least ``border`` px inside both images (``u <= u_max``, ``v <= v_max``). It is hidden when
+    a finite point ``pts[j]`` (rig frame, left pixel ``puv[j]``) nearer than ``z - hide_dz``
+    falls, with 2 px to spare, in the cell's picture: ``x +- half`` wide, and from the floor to
+    the top of what the cell held (``top_m``) high. One in view and not hidden gets
+    ``evidence *= miss_factor``; then ``top_m = 0`` where evidence is below ``keep_top``.
+    """
+    n = evidence.shape[1]
+    for k in range(cand.shape[0]):
+        iz = cand[k] // n
+        ix = cand[k] - iz * n
+        x, y, z = cr[k, 0], cr[k, 1], cr[k, 2]
+        # z == 0 passes only if z_lo < 0: the projections are then infinite or NaN, out of view
+        seen = z > z_lo and z < z_hi and z != 0.0
+        if seen:
+            u = fx * (x + half_b) / z + cx0
+            v = cy0 - fy * y / z
+            ur = fx * (x - half_b) / z + cx1
+            vr = cy1 - fy * y / z
+            seen = (border <= u <= u_max and border <= v <= v_max
+                    and border <= ur <= u_max and border <= vr <= v_max)
+        if seen and use_x:
+            seen = x_lo < x < x_hi
+        if seen:
+            zc = z if z >= 1e-3 else 1e-3
+            u0 = fx * (x - half + half_b) / zc + cx0 - 2
+            u1 = fx * (x + half + half_b) / zc + cx0 + 2
+            ht = np.float32(0.5) * top_m[iz, ix]
+            v0 = cy0 - fy * (y + ht) / zc - 2
+            v1 = cy0 - fy * (y - ht) / zc + 2
+            z_near = zc - hide_dz
+            for j in range(pts.shape[0]):
+                if (finite[j] and u0 <= puv[j, 0] <= u1 and v0 <= puv[j, 1] <= v1
+                        and pts[j, 2] < z_near):
+                    seen = False
+                    break
+        if seen:
+            evidence[iz, ix] *= miss_factor
+        if evidence[iz, ix] < keep_top:
+            top_m[iz, ix] = 0.0
 
 
 class LocalObstacleMap:
@@ -592,6 +796,15 @@ class LocalObstacleMap:
         self.origin = None  # world (x, z) of the corner of cell (0, 0)
         self._last_t: int | None = None
         self.frames = 0
+        # scratch of update(), kept between frames
+        self._hit = np.zeros((n, n), bool)
+        self._cleared = np.zeros((n, n), bool)
+        self._finite = np.empty(256, bool)
+        self._xz = np.empty((256, 2))
+        self._height = np.empty(256)
+        self._ray_scratch = np.empty((3, _RAY_CHUNK))
+        self._cand = np.empty(4 * n, np.int64)
+        self._cw = np.empty((4 * n, 3))
 
     # -- geometry
     def _cells(self, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -639,7 +852,7 @@ class LocalObstacleMap:
         """
         cfg = self.config
         T = np.asarray(T_world_rig, dtype=np.float64)
-        if T.shape != (4, 4) or not np.all(np.isfinite(T)):
+        if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_world_rig must be a finite (4, 4) matrix")
         h_cam = self.mount_height_m if self.mount_height_m is not None else result.rig.mount_height_m
         if h_cam is None:
@@ -653,74 +866,52 @@ class LocalObstacleMap:
             factor *= 0.5 ** ((t_ns - self._last_t) * 1e-9 / cfg.half_life_s)
         if t_ns is not None:
             self._last_t = int(t_ns)
-        if factor != 1.0:
-            self.evidence *= np.float32(factor)
         self.frames += 1
 
         pts = np.asarray(result.points, dtype=np.float64)
-        finite = np.all(np.isfinite(pts), axis=1)
-        pts = pts[finite]
-        obstacle = np.asarray(result.obstacle)[finite] >= 0
-        pw = points_to_world(pts, T)
-        height = pw[:, 1] - floor_y
-        xz = pw[:, [0, 2]]
-        hit = np.zeros((self.n, self.n), bool)
-        if obstacle.any():
-            ix, iz, ok = self._cells(xz[obstacle])
-            ix, iz, h = ix[ok], iz[ok], height[obstacle][ok]
-            np.add.at(self.evidence, (iz, ix), np.float32(cfg.hit_weight))
-            np.maximum.at(self.top_m, (iz, ix), h.astype(np.float32))
-            hit[iz, ix] = True
-        np.minimum(self.evidence, np.float32(cfg.max_evidence), out=self.evidence)
-
-        # free space along the viewing rays
-        cleared = np.zeros((self.n, self.n), bool)
-        if pts.shape[0]:
-            _clear_rays(np.ascontiguousarray(xz), np.ascontiguousarray(height), float(cam[0]), float(cam[2]),
-                        float(h_cam), float(self.origin[0]), float(self.origin[1]), float(cfg.resolution_m),
-                        float(cfg.clear_margin_m), self.top_m, cleared)
-            cleared &= ~hit
-            self.evidence[cleared] *= np.float32(cfg.free_factor)
-
-        # misses: occupied, in view, not behind anything seen this frame, no point
-        cand = (self.evidence >= 0.5 * cfg.occupied_threshold) & ~hit & ~cleared
-        if cand.any():
-            iz, ix = np.nonzero(cand)
-            xs, zs = self.cell_centres()
-            cw = np.stack([xs[ix], floor_y + 0.5 * self.top_m[iz, ix], zs[iz]], axis=1)
+        n_rows = pts.shape[0]
+        if self._finite.shape[0] < n_rows:
+            self._finite = np.empty(2 * n_rows, bool)
+            self._xz = np.empty((2 * n_rows, 2))
+            self._height = np.empty(2 * n_rows)
+        finite = self._finite[:n_rows]
+        n_pts = _finite_rows(pts, finite)
+        obstacle = np.asarray(result.obstacle)
+        if n_pts < n_rows:
+            pts_in_rig, obstacle = pts[finite], obstacle[finite]
+        else:
+            pts_in_rig = np.ascontiguousarray(pts)  # as pts[finite] would be
+        pw = points_to_world(pts_in_rig, T)
+        ox, oz = float(self.origin[0]), float(self.origin[1])
+        res = float(cfg.resolution_m)
+        miss_threshold = np.float32(0.5 * cfg.occupied_threshold)  # numpy compares float32 evidence in float32
+        keep_top = np.float32(0.05)
+        # fading, hits, cap, free space along the viewing rays, and the cells that may be misses
+        # (occupied, neither hit nor cleared)
+        n_cand = _add_points(pw, obstacle, float(floor_y), float(cam[0]), float(cam[2]), float(h_cam), ox, oz, res,
+                             float(cfg.clear_margin_m), np.float32(factor), np.float32(cfg.hit_weight),
+                             np.float32(cfg.max_evidence), np.float32(cfg.free_factor), miss_threshold, keep_top,
+                             self.evidence, self.top_m, self._hit, self._cleared, self._xz, self._height,
+                             self._ray_scratch, self._cand, self._cw)
+        if n_cand > self._cand.shape[0]:
+            self._cand = np.empty(2 * n_cand, np.int64)
+            self._cw = np.empty((2 * n_cand, 3))
+            _list_candidates(self.evidence, self._hit, self._cleared, miss_threshold, float(floor_y), ox, oz, res,
+                             self.top_m, self._cand, self._cw)
+        if n_cand:
+            # misses: in view, not hidden behind a point seen this frame
             R, r = T[:3, :3], T[:3, 3]
-            cr = (cw - r) @ R
+            cr = (self._cw[:n_cand] - r) @ R
             rig = result.rig
             z_lo, z_hi = result.volume.z_m
-            with np.errstate(divide="ignore", invalid="ignore"):
-                uv, _ = rig.project(cr)
-            ur = rig.project_right(cr)
+            x_m = result.volume.x_m
             m = cfg.border_margin_px
-            inview = (cr[:, 2] > z_lo) & (cr[:, 2] < z_hi - cfg.resolution_m) & rig.in_view(uv, m) & rig.in_view(ur, m)
-            if result.volume.x_m is not None:
-                inview &= (cr[:, 0] > result.volume.x_m[0]) & (cr[:, 0] < result.volume.x_m[1])
-            if inview.any() and pts.shape[0]:
-                # hidden: a point seen this frame, nearer, inside the cell's picture (its width
-                # and its height from the floor to the top of what it held)
-                sel_i = np.flatnonzero(inview)
-                c = cr[sel_i]
-                half = 0.5 * cfg.resolution_m
-                zc = np.maximum(c[:, 2], 1e-3)
-                u0 = rig.fx * (c[:, 0] - half + 0.5 * rig.baseline_m) / zc + rig.cx0
-                u1 = rig.fx * (c[:, 0] + half + 0.5 * rig.baseline_m) / zc + rig.cx0
-                y_top = c[:, 1] + 0.5 * self.top_m[iz[sel_i], ix[sel_i]]
-                y_bot = c[:, 1] - 0.5 * self.top_m[iz[sel_i], ix[sel_i]]
-                v0 = rig.cy0 - rig.fy * y_top / zc
-                v1 = rig.cy0 - rig.fy * y_bot / zc
-                puv = np.asarray(result.uv, dtype=np.float64)[finite]
-                pz = pts[:, 2]
-                hidden = ((puv[None, :, 0] >= u0[:, None] - 2) & (puv[None, :, 0] <= u1[:, None] + 2)
-                          & (puv[None, :, 1] >= v0[:, None] - 2) & (puv[None, :, 1] <= v1[:, None] + 2)
-                          & (pz[None, :] < zc[:, None] - 1.5 * cfg.resolution_m)).any(axis=1)
-                inview[sel_i[hidden]] = False
-            sel = inview
-            self.evidence[iz[sel], ix[sel]] *= np.float32(cfg.miss_factor)
-        self.top_m[self.evidence < 0.05] = 0.0
+            _apply_misses(self._cand[:n_cand], cr, pts, np.asarray(result.uv, dtype=np.float64), finite, float(z_lo),
+                          float(z_hi - cfg.resolution_m), x_m is not None, float(x_m[0]) if x_m is not None else 0.0,
+                          float(x_m[1]) if x_m is not None else 0.0, rig.fx, rig.fy, rig.cx0, rig.cy0, rig.cx1,
+                          rig.cy1, 0.5 * rig.baseline_m, float(rig.width - 1 - m), float(rig.height - 1 - m),
+                          float(m), 0.5 * cfg.resolution_m, 1.5 * cfg.resolution_m, np.float32(cfg.miss_factor),
+                          keep_top, self.evidence, self.top_m)
 
     # -- queries
     def occupied_mask(self) -> np.ndarray:
