@@ -11,7 +11,7 @@ from quorumstereo.simulate import (GroundTruthDetector, Mover, ObstacleMemory, R
                                    clearance,
                                    command_simulate, make_room, min_clearance, obstacle_shapes, robot_footprint,
                                    robot_pose_matrix, room_is_solvable, room_seed, simulate_room, summarize,
-                                   wall_shapes)
+                                   wall_shapes, widest_free_path_m)
 
 FLOOR = -0.5
 
@@ -82,6 +82,24 @@ def test_solvability_check():
     with_gap = [Shape("polygon", vertices=((-1.5, 2.0), (0.6, 2.0), (0.6, 2.3), (-1.5, 2.3)))]
     assert room_is_solvable(with_gap, bounds, (0, 0), (0, 4), gap_m=0.5)  # 0.9 m gap
     assert not room_is_solvable(with_gap, bounds, (0, 0), (0, 4), gap_m=1.0)
+
+
+def test_widest_free_path_matches_the_solvability_check():
+    bounds = (-1.5, 1.5, -0.5, 5.0)
+    wall_across = [Shape("polygon", vertices=((-1.5, 2.0), (1.5, 2.0), (1.5, 2.3), (-1.5, 2.3)))]
+    assert widest_free_path_m(wall_across, bounds, (0, 0), (0, 4)) == 0.0
+    # a 0.9 m gap between a wall piece and the right wall, and a pole 0.5 m from the left wall
+    with_gap = [Shape("polygon", vertices=((-1.5, 2.0), (0.6, 2.0), (0.6, 2.3), (-1.5, 2.3))),
+                Shape("circle", (-0.85, 1.0), radius=0.15)]
+    w = widest_free_path_m(with_gap, bounds, (0, 0), (0, 4))
+    assert 0.85 <= w <= 0.9  # the grid's cell centres lie up to half a cell inside the gap
+    rig = StereoRig.seed()
+    for case in [(with_gap, bounds, (0, 0), (0, 4))] + [
+            ([s for k, o in enumerate(r.scene.obstacles) if k not in {m.obstacle for m in r.movers}
+              for s in obstacle_shapes(o, k, floor_y_m=FLOOR, height_m=0.6)], r.bounds, (0, 0), r.goal_xz)
+            for r in (make_room(room_seed(2, i), index=i, rig=rig) for i in range(3))]:
+        w = widest_free_path_m(*case)
+        assert room_is_solvable(*case, gap_m=w - 1e-9) and not room_is_solvable(*case, gap_m=w + 1e-6)
 
 
 def test_rooms_are_seeded_and_solvable():

@@ -373,6 +373,70 @@ def room_is_solvable(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, gap_
     return False
 
 
+def _clearance_grid(shapes: Sequence[Shape], bounds, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance from each cell centre of :func:`_grid_blocked`'s grid to the nearest wall or
+    footprint (negative inside one): a cell is blocked for an inflation ``r`` where it is ``< r``."""
+    x_lo, x_hi, z_lo, z_hi = bounds
+    xs = np.arange(x_lo + cell / 2, x_hi, cell)
+    zs = np.arange(z_lo + cell / 2, z_hi, cell)
+    X, Z = np.meshgrid(xs, zs, indexing="ij")
+    c = np.minimum(np.minimum(X - x_lo, x_hi - X), np.minimum(Z - z_lo, z_hi - Z))
+    for s in shapes:
+        if s.kind == "circle":
+            c = np.minimum(c, np.hypot(X - s.centre[0], Z - s.centre[1]) - s.radius)
+            continue
+        v = s.verts()
+        d = np.full(X.shape, np.inf)
+        inside_pos = np.ones(X.shape, bool)
+        inside_neg = np.ones(X.shape, bool)
+        for i in range(v.shape[0]):  # as _point_polygon, for every cell at once
+            a, e = v[i], v[(i + 1) % v.shape[0]] - v[i]
+            wx, wz = X - a[0], Z - a[1]
+            t = np.clip((wx * e[0] + wz * e[1]) / max(float(e @ e), 1e-18), 0.0, 1.0)
+            d = np.minimum(d, np.hypot(wx - t * e[0], wz - t * e[1]))
+            cross = e[0] * wz - e[1] * wx
+            inside_pos &= cross >= 0
+            inside_neg &= cross <= 0
+        c = np.minimum(c, np.where(inside_pos | inside_neg, -d, d))
+    return c, xs, zs
+
+
+def widest_free_path_m(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, cell_m: float = 0.05) -> float:
+    """Diameter of the widest disc that can go from start to goal between the footprints: how
+    tight a room is for a robot.
+
+    Exact on :func:`room_is_solvable`'s grid: a disc of this diameter gets through, and any
+    wider one does not (the bottleneck of the cells' clearance along the best 4-connected path,
+    found by bisection over the clearance values). 0 if the start or the goal is blocked.
+    """
+    import cv2
+
+    c, xs, zs = _clearance_grid(shapes, bounds, cell_m)
+
+    def cell_of(p):
+        return (int(np.clip(np.searchsorted(xs, p[0]), 0, xs.size - 1)),
+                int(np.clip(np.searchsorted(zs, p[1]), 0, zs.size - 1)))
+
+    s, g = cell_of(start_xz), cell_of(goal_xz)
+    values = np.unique(c[c <= min(c[s], c[g])])
+    values = values[values >= 0]
+
+    def connected(r: float) -> bool:
+        _, lab = cv2.connectedComponents((c >= r).astype(np.uint8), connectivity=4)
+        return lab[s] == lab[g]
+
+    if values.size == 0 or not connected(values[0]):
+        return 0.0
+    lo, hi = 0, values.size - 1  # connected at values[lo]; the answer lies in values[lo:hi + 1]
+    while lo < hi:
+        mid = (lo + hi + 1) // 2
+        if connected(values[mid]):
+            lo = mid
+        else:
+            hi = mid - 1
+    return float(2.0 * values[lo])
+
+
 #: Textures of the rooms: aperiodic noise only. The renderer's photographs are tiles that repeat,
 #: and a repeat inside the disparity range is a second, equally good match: a ghost obstacle at a
 #: third of the distance, for StereoBM and the colony alike.
@@ -771,7 +835,9 @@ class RoomResult:
     pose was not there (a failure: ``reached`` is then false). ``plan_ms_max`` is the longest
     route search (after the first frame). ``mover_wait_steps`` counts the steps a moving
     obstacle stood still to yield to the robot (summed over the movers): a robot and a mover
-    waiting for each other show here.
+    waiting for each other show here. ``widest_path_m`` is how tight the room is: the widest
+    disc that gets from start to goal between the static obstacles' true footprints
+    (:func:`widest_free_path_m`; the robot is ``robot_width_m`` wide).
     """
 
     index: int
@@ -801,6 +867,7 @@ class RoomResult:
     believed_reached: bool = False
     plan_ms_max: float = 0.0
     mover_wait_steps: int = 0
+    widest_path_m: float | None = None
 
     def to_dict(self) -> dict:
         from .result import _clean
@@ -1070,7 +1137,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         mean_points=float(np.mean(n_points)) if n_points else 0.0,
         pose_drift_m=float(math.hypot(x - bx, z - bz)), collision_steps=tuple(coll_steps),
         collision_with=tuple(coll_with), believed_reached=bool(believed > 0 and not reached),
-        plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0, mover_wait_steps=int(mover_waits))
+        plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0, mover_wait_steps=int(mover_waits),
+        widest_path_m=widest_free_path_m(static_shapes, room.bounds, room.start[:2], room.goal_xz))
 
 
 # ============================================================================ animation
@@ -1330,10 +1398,26 @@ def summarize(results: Sequence[dict], *, fps_target: float = 15.0) -> dict:
         "mean_points": float(np.mean([r["mean_points"] for r in results])),
         "believed_reached_not_reached": int(sum(bool(r.get("believed_reached", False)) for r in results)),
         "plan_ms_max": float(max(r.get("plan_ms_max", 0.0) for r in results)),
+        "reached_by_widest_path": _by_widest_path(results),
         "targets": {"no_collision": coll_rooms == 0, "reached_90pct": reached >= 0.9 * n,
                     "perception_real_time_15fps": bool(np.median(pf) >= fps_target),
                     "whole_loop_real_time_15fps": bool(np.median(loop) >= fps_target)},
     }
+    return out
+
+
+#: Bins of :func:`summarize`'s goals by how tight the rooms are (widest free path, m).
+WIDEST_PATH_BINS = (0.0, 0.6, 0.8, 1.0, math.inf)
+
+
+def _by_widest_path(results: Sequence[dict]) -> dict:
+    """``{"0.6-0.8": [reached, rooms], ...}`` over the rooms whose widest path is known."""
+    out = {}
+    for lo, hi in zip(WIDEST_PATH_BINS[:-1], WIDEST_PATH_BINS[1:]):
+        rs = [r for r in results if r.get("widest_path_m") is not None and lo <= r["widest_path_m"] < hi]
+        if rs:
+            key = f"<{hi:g}" if lo == 0 else (f">={lo:g}" if math.isinf(hi) else f"{lo:g}-{hi:g}")
+            out[key] = [sum(bool(r["reached"]) for r in rs), len(rs)]
     return out
 
 
@@ -1449,4 +1533,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
                   f"perception+policy {s['perception_fps_median']:.0f} fps "
                   f"(median; min {s['perception_fps_min']:.0f}), "
                   f"whole loop with rendering {s['loop_fps_median']:.1f} fps")
+            if s.get("reached_by_widest_path"):
+                print("  goals by the room's widest free path (m): " + ", ".join(
+                    f"{k}: {v[0]}/{v[1]}" for k, v in s["reached_by_widest_path"].items()))
     return 0
