@@ -320,62 +320,10 @@ def _shapes_of(scene, *, floor_y: float, height: float, skip=()) -> list[Shape]:
     return out
 
 
-def _grid_blocked(shapes: Sequence[Shape], bounds, cell: float,
-                  inflate: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    x_lo, x_hi, z_lo, z_hi = bounds
-    xs = np.arange(x_lo + cell / 2, x_hi, cell)
-    zs = np.arange(z_lo + cell / 2, z_hi, cell)
-    X, Z = np.meshgrid(xs, zs, indexing="ij")
-    blocked = (X - x_lo < inflate) | (x_hi - X < inflate) | (Z - z_lo < inflate) | (z_hi - Z < inflate)
-    for s in shapes:
-        if s.kind == "circle":
-            blocked |= np.hypot(X - s.centre[0], Z - s.centre[1]) < s.radius + inflate
-        else:
-            v = s.verts()
-            lo, hi = v.min(axis=0) - inflate, v.max(axis=0) + inflate
-            m = (X >= lo[0]) & (X <= hi[0]) & (Z >= lo[1]) & (Z <= hi[1])
-            for i, j in zip(*np.nonzero(m)):
-                if _point_polygon(np.array([X[i, j], Z[i, j]]), v) < inflate:
-                    blocked[i, j] = True
-    return blocked, xs, zs
-
-
-def room_is_solvable(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, gap_m: float,
-                     cell_m: float = 0.05) -> bool:
-    """Whether a disc of diameter ``gap_m`` can go from start to goal between the footprints.
-
-    A breadth-first search on a grid of ``cell_m`` over the room inside ``bounds`` (walls),
-    with every footprint inflated by ``gap_m / 2``.
-    """
-    from collections import deque
-
-    blocked, xs, zs = _grid_blocked(shapes, bounds, cell_m, 0.5 * gap_m)
-
-    def cell_of(p):
-        return (int(np.clip(np.searchsorted(xs, p[0]) - 0, 0, xs.size - 1)),
-                int(np.clip(np.searchsorted(zs, p[1]) - 0, 0, zs.size - 1)))
-
-    s, g = cell_of(start_xz), cell_of(goal_xz)
-    if blocked[s] or blocked[g]:
-        return False
-    seen = np.zeros_like(blocked)
-    seen[s] = True
-    q = deque([s])
-    while q:
-        i, j = q.popleft()
-        if (i, j) == g:
-            return True
-        for di, dj in ((1, 0), (-1, 0), (0, 1), (0, -1)):
-            a, b = i + di, j + dj
-            if 0 <= a < xs.size and 0 <= b < zs.size and not seen[a, b] and not blocked[a, b]:
-                seen[a, b] = True
-                q.append((a, b))
-    return False
-
-
 def _clearance_grid(shapes: Sequence[Shape], bounds, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Distance from each cell centre of :func:`_grid_blocked`'s grid to the nearest wall or
-    footprint (negative inside one): a cell is blocked for an inflation ``r`` where it is ``< r``."""
+    """Distance from each cell centre of a grid of ``cell`` over the room inside ``bounds``
+    (walls) to the nearest wall or footprint (negative inside one, as :func:`_point_polygon`),
+    and the cells' centres along ``x`` and ``z``: a disc of radius ``r`` fits where it is ``>= r``."""
     x_lo, x_hi, z_lo, z_hi = bounds
     xs = np.arange(x_lo + cell / 2, x_hi, cell)
     zs = np.arange(z_lo + cell / 2, z_hi, cell)
@@ -401,6 +349,38 @@ def _clearance_grid(shapes: Sequence[Shape], bounds, cell: float) -> tuple[np.nd
     return c, xs, zs
 
 
+def _free_grid(shapes, bounds, start_xz, goal_xz, cell_m):
+    """:func:`_clearance_grid` and the cells of the start and the goal."""
+    c, xs, zs = _clearance_grid(shapes, bounds, cell_m)
+
+    def cell_of(p):
+        return (int(np.clip(np.searchsorted(xs, p[0]), 0, xs.size - 1)),
+                int(np.clip(np.searchsorted(zs, p[1]), 0, zs.size - 1)))
+
+    return c, cell_of(start_xz), cell_of(goal_xz)
+
+
+def _fits_through(c: np.ndarray, s, g, radius: float) -> bool:
+    """Whether cells ``s`` and ``g`` are joined by 4-connected cells of clearance ``>= radius``."""
+    import cv2
+
+    if c[s] < radius or c[g] < radius:
+        return False
+    _, lab = cv2.connectedComponents((c >= radius).astype(np.uint8), connectivity=4)
+    return bool(lab[s] == lab[g])
+
+
+def room_is_solvable(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, gap_m: float,
+                     cell_m: float = 0.05) -> bool:
+    """Whether a disc of diameter ``gap_m`` can go from start to goal between the footprints.
+
+    On a grid of ``cell_m`` over the room inside ``bounds`` (walls): the start's and the goal's
+    cells are joined by 4-connected cells at least ``gap_m / 2`` from every footprint and wall.
+    """
+    c, s, g = _free_grid(shapes, bounds, start_xz, goal_xz, cell_m)
+    return _fits_through(c, s, g, 0.5 * gap_m)
+
+
 def widest_free_path_m(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, cell_m: float = 0.05) -> float:
     """Diameter of the widest disc that can go from start to goal between the footprints: how
     tight a room is for a robot.
@@ -409,28 +389,15 @@ def widest_free_path_m(shapes: Sequence[Shape], bounds, start_xz, goal_xz, *, ce
     wider one does not (the bottleneck of the cells' clearance along the best 4-connected path,
     found by bisection over the clearance values). 0 if the start or the goal is blocked.
     """
-    import cv2
-
-    c, xs, zs = _clearance_grid(shapes, bounds, cell_m)
-
-    def cell_of(p):
-        return (int(np.clip(np.searchsorted(xs, p[0]), 0, xs.size - 1)),
-                int(np.clip(np.searchsorted(zs, p[1]), 0, zs.size - 1)))
-
-    s, g = cell_of(start_xz), cell_of(goal_xz)
+    c, s, g = _free_grid(shapes, bounds, start_xz, goal_xz, cell_m)
     values = np.unique(c[c <= min(c[s], c[g])])
     values = values[values >= 0]
-
-    def connected(r: float) -> bool:
-        _, lab = cv2.connectedComponents((c >= r).astype(np.uint8), connectivity=4)
-        return lab[s] == lab[g]
-
-    if values.size == 0 or not connected(values[0]):
+    if values.size == 0 or not _fits_through(c, s, g, values[0]):
         return 0.0
-    lo, hi = 0, values.size - 1  # connected at values[lo]; the answer lies in values[lo:hi + 1]
+    lo, hi = 0, values.size - 1  # it fits at values[lo]; the answer lies in values[lo:hi + 1]
     while lo < hi:
         mid = (lo + hi + 1) // 2
-        if connected(values[mid]):
+        if _fits_through(c, s, g, values[mid]):
             lo = mid
         else:
             hi = mid - 1
