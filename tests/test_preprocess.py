@@ -32,8 +32,9 @@ def test_grey_pyramid_matches_opencv(shape, levels):
     assert [g.shape for g in got] == [w.shape for w in want]
     for g, w in zip(got, want):
         np.testing.assert_array_equal(g, w)
-    # every byte value of every channel, and the grey path
-    assert all(np.array_equal(a, b) for a, b in zip(grey_pyramid(want[0], levels), build_pyramid(want[0], levels)))
+    # the grey path
+    for pyr in (grey_pyramid(want[0], levels), build_pyramid(want[0], levels)):
+        assert all(np.array_equal(a, b) for a, b in zip(pyr, want))
 
 
 def test_grey_pyramid_every_colour_and_views():
@@ -51,7 +52,7 @@ def test_grey_pyramid_every_colour_and_views():
         np.testing.assert_array_equal(g, w)
     grey = to_grey(sbs)
     grey.flags.writeable = False
-    for g, w in zip(grey_pyramid(grey, 2), build_pyramid(grey, 2)):
+    for g, w in zip(grey_pyramid(grey, 2), _opencv_pyramid(grey, 2)):
         np.testing.assert_array_equal(g, w)
 
 

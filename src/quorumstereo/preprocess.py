@@ -7,8 +7,8 @@ Grey is OpenCV's ``COLOR_BGR2GRAY`` (ITU-R BT.601 weights in 15-bit fixed point:
 one below, rounded half up (``cv2.INTER_AREA`` at exactly half size). :func:`grey_pyramid`
 computes both in one pass over a colour image (a compiled kernel,
 :func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and the levels are made
-from rows still in the cache. Its output is bit for bit what :func:`to_grey` and
-:func:`build_pyramid` give (``test_grey_pyramid_matches_opencv``).
+from rows still in the cache. Its output is bit for bit what OpenCV's ``cvtColor`` and
+``resize`` give (``test_grey_pyramid_matches_opencv``); :func:`build_pyramid` is it on a grey image.
 """
 
 from __future__ import annotations
@@ -122,17 +122,10 @@ def prepare_pair(left: np.ndarray, right: np.ndarray, rig: StereoRig, *,
 def build_pyramid(grey: np.ndarray, levels: int) -> list[np.ndarray]:
     """``levels + 1`` images, each half the size of the one before (2x2 area averaging).
 
-    All are ``(H, W)`` uint8, the first ``grey`` itself.
+    All are ``(H, W)`` uint8, the first ``grey`` itself (:func:`grey_pyramid` of a grey image:
+    made contiguous, and copied if read-only).
     """
-    pyr = [grey]
-    for _ in range(levels):
-        g = pyr[-1]
-        h, w = g.shape[0] // 2, g.shape[1] // 2
-        if h < 8 or w < 8:
-            raise ImageError(f"image too small for {levels} pyramid levels ({grey.shape[1]}x{grey.shape[0]})")
-        # an even-sized input takes OpenCV's fast 2x2 averaging path
-        pyr.append(cv2.resize(g[: 2 * h, : 2 * w], (w, h), interpolation=cv2.INTER_AREA))
-    return pyr
+    return grey_pyramid(grey, levels)
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
@@ -201,8 +194,8 @@ def checked_pair(left: np.ndarray, right: np.ndarray, rig: StereoRig, *,
 
 def grey_pyramid(image: np.ndarray, levels: int, *, name: str = "image",
                  out: list[np.ndarray] | None = None) -> list[np.ndarray]:
-    """Grey conversion and pyramid of one image: :func:`to_grey` then :func:`build_pyramid`,
-    bit for bit, in one pass over a colour image.
+    """Grey conversion and pyramid of one image (:func:`to_grey`, then 2x2 means), in one pass
+    over a colour image.
 
     Parameters
     ----------
@@ -222,7 +215,7 @@ def grey_pyramid(image: np.ndarray, levels: int, *, name: str = "image",
     -------
     list of ``levels + 1`` uint8 ndarray
         ``(H >> k, W >> k)`` each; for a grey ``image`` the first is ``image`` itself (made
-        contiguous).
+        contiguous, and copied if read-only).
 
     Examples
     --------
