@@ -28,7 +28,7 @@ def _config_from_args(args) -> "LocatorConfig":  # noqa: F821
 
     changes = {}
     for name in ("agents", "seed", "engine", "window", "similarity", "levels", "iterations",
-                 "quorum_threshold", "quorum_radius_m"):
+                 "quorum_threshold", "quorum_radius_m", "side_probes"):
         v = getattr(args, name, None)
         if v is not None:
             changes[name] = v
@@ -205,6 +205,8 @@ def _add_search_options(p: argparse.ArgumentParser, *, basic: bool = True) -> No
     g.add_argument("--iterations", type=int, help="most colony rounds")
     g.add_argument("--quorum-threshold", type=int, dest="quorum_threshold", help="quorum threshold T")
     g.add_argument("--quorum-radius", type=_float, dest="quorum_radius_m", help="quorum radius h, metres")
+    g.add_argument("--side-probes", type=int, dest="side_probes", metavar="N",
+                   help="slanted searches a frame for obliquely seen sides of obstacles (default 0: none; 8 is plenty)")
     g.add_argument("--vertical-offset", type=_offset, metavar="PX|auto",
                    help="vertical offset of the right image the matching tolerates ('auto' measures it)")
 

@@ -24,6 +24,9 @@ One colony run (:func:`run_colony`) does, on an image pyramid:
 4. **Coarse to fine.** Settled bacteria climb again at each finer level with a short scan
    around their depth, then a parabola gives sub-pixel disparity, the full-resolution window
    gives the final similarity, and a left-right check from the right image confirms it.
+5. **Side faces** (:func:`_side_faces`): from the reported points, probes beside them match
+   windows stretched along the slant of a vertical plane seen obliquely (the side of a box the
+   robot is about to pass), which no upright window matches; a face that matches grows.
 
 The scan engine (:func:`run_scan`) is the honest yardstick on the same kernels: random
 textured pixels, each scanned over the whole disparity range at full resolution, with the
@@ -38,7 +41,8 @@ from collections import namedtuple
 import numpy as np
 from numba import njit
 
-from .kernels import LOWEST, _best_peak, _best_two_peaks, _plane_score, _ray_scores, _sobel_gradient, _sobel_texture, _subpixel
+from .kernels import (LOWEST, _best_peak, _best_two_peaks, _plane_score, _ray_scores, _slant_score, _sobel_gradient,
+                      _sobel_texture, _subpixel)
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -77,12 +81,28 @@ EngineParams = namedtuple("EngineParams", [
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
-    "p_entry", "entry_strip", "receptor_half_u", "base_max",
+    "p_entry", "entry_strip", "receptor_half_u", "base_max", "side_probes", "side_similarity",
 ])
 
 # Indices into the stats vector.
-ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, ST_SEEDED, ST_TRACKED = range(9)
-N_STATS = 9
+ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, ST_SEEDED, ST_TRACKED, ST_SIDE = range(10)
+N_STATS = 10
+
+#: Slants (disparity change per image column) a side-face probe tries: up to this much either
+#: way (beyond, one camera sees the face nearly edge on), on a grid this fine; a face grows on
+#: at its slant give or take :data:`SIDE_SLANT_STEP`, on a grid half as fine.
+SIDE_SLANT_MAX = 0.9
+SIDE_SLANT_GRID = 0.15
+SIDE_SLANT_STEP = 0.1
+#: An upright source's probe is skipped when the upright windows there see a clear surface
+#: further in disparity than any plane through the source reaches, give or take this (px).
+SIDE_BACKGROUND_PX = 6.0
+#: Bins of disparity by which the side-face sources are ordered, nearest first.
+SIDE_BINS = 16
+#: Least slant of a side-face point: a flatter face is the fronto-parallel windows' business.
+SIDE_SLANT_MIN = 0.2
+#: A side-face point's slanted window must match this much better than an upright one.
+SIDE_GAIN = 0.05
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -794,9 +814,304 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
     return True
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _side_best(L0, R0, u, v, dv, d_src, du, s_lo, s_hi, s_step, through, half, r, mode, best):
+    """Best slanted match at ``(u, v)`` over slants ``s_lo .. s_hi`` (step ``s_step``, within
+    ``+-SIDE_SLANT_MAX``) and the integer disparities within ``half`` px of ``d_src + s * du``, the
+    plane through a source point ``du`` columns away (``through``), or else of any disparity
+    between that and ``d_src`` (a plane that meets the source's upright surface somewhere
+    between the two, as a box's side meets its front at the crease). Fills ``best``: score, disparity,
+    slant, the scores at disparity - 1 and + 1 of an interior peak, and the best upright
+    score; returns the number of windows compared."""
+    best[0] = LOWEST
+    best[5] = LOWEST
+    n = 0
+    ns = int(round((s_hi - s_lo) / s_step)) + 1
+    for k in range(ns):
+        sl = s_lo + k * s_step
+        if abs(sl) > SIDE_SLANT_MAX + 1e-9:
+            continue
+        upright = abs(sl) < 1e-9
+        d_far = d_src + sl * du
+        lo = int(round(d_far)) - half
+        hi = int(round(d_far)) + half
+        if not through:
+            lo = min(lo, int(round(d_src)) - half)
+            hi = max(hi, int(round(d_src)) + half)
+        sm = _slant_score(L0, R0, u, v, dv, float(lo), sl, r, mode)
+        s0 = _slant_score(L0, R0, u, v, dv, float(lo + 1), sl, r, mode)
+        n += 2
+        if upright:
+            best[5] = max(best[5], sm, s0)
+        for c in range(lo + 1, hi):
+            sp = _slant_score(L0, R0, u, v, dv, float(c + 1), sl, r, mode)
+            n += 1
+            if upright:
+                best[5] = max(best[5], sp)
+            if s0 > best[0] and sm > LOWEST and sp > LOWEST and s0 >= sm and s0 >= sp:
+                best[0] = s0
+                best[1] = c
+                best[2] = sl
+                best[3] = sm
+                best[4] = sp
+            sm = s0
+            s0 = sp
+    return n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _side_receptor(L0, R0, u, v, dv, d_pred, sl, r, mode, floor_s):
+    """Sub-pixel disparity of the slanted plane's best match within 2 px of ``d_pred`` at
+    ``(u, v)``, and whether it is an interior peak of at least ``floor_s``."""
+    dc = int(round(d_pred))
+    sm = _slant_score(L0, R0, u, v, dv, float(dc - 2), sl, r, mode)
+    s0 = _slant_score(L0, R0, u, v, dv, float(dc - 1), sl, r, mode)
+    bs = LOWEST
+    bd = 0.0
+    for c in range(dc - 1, dc + 2):
+        sp = _slant_score(L0, R0, u, v, dv, float(c + 1), sl, r, mode)
+        if s0 > bs and sm > LOWEST and sp > LOWEST and s0 >= sm and s0 >= sp:
+            bs = s0
+            bd = c + _subpixel(sm, s0, sp)
+        sm = s0
+        s0 = sp
+    return bd, bs >= floor_s
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, fwork, cover, small, scratch, acc):
+    """5. Side faces: points on vertical surfaces seen obliquely, grown sideways from the
+    reported points.
+
+    An upright square window assumes one disparity across it; the side of a box seen
+    obliquely, a wall the robot drives along, changes its disparity by up to a pixel per
+    column (``baseline * n_x / distance`` for a vertical plane of normal ``n`` at that
+    distance from the camera), and its right view is squeezed or stretched to match no upright
+    window: the colony finds nothing there, just where the robot passes closest. A rectified
+    level rig sees a vertical plane's disparity constant down each column, so the plane has
+    one unknown more, its slant along the row.
+
+    The sources are the reported points, nearest first. From each, a probe ``step = 2 r_fine +
+    2`` px to the left and to the right (and, if that one lands across a crease, twice as far)
+    is skipped where an upright window still matches near the source's disparity (its face
+    goes on facing the cameras), or where the upright windows of the top level see a clear
+    surface further in disparity than any plane through the source reaches (the background
+    beside a silhouette). Else it searches the slants of a face that recedes from the source
+    (the side of a convex obstacle: disparity falling away from it), up to
+    :data:`SIDE_SLANT_MAX`, on pyramid level 2 between the source's disparity and that of the
+    plane through it, then the best slant and its neighbours at full resolution. It is
+    reported when its best slanted window matches at least ``side_similarity``, better than
+    any upright window there by :data:`SIDE_GAIN`, with a slant of at least
+    :data:`SIDE_SLANT_MIN`, an interior peak in disparity, Sobel texture above the gate,
+    inside the volume and off the floor, and when four receptors (``consistency_px`` away) find
+    their own peaks on the same vertical plane: above and below at its disparity, left and
+    right on one line with it, their slope within :data:`SIDE_SLANT_STEP` of its slant (that
+    slope becomes the point's slant). A side-face point probes on ``2 step`` further in its
+    own direction and up and down its column, through its own plane, so a face grows across.
+
+    At most ``side_probes`` searches from the sources and ``4 side_probes`` from side-face
+    points run a frame; the points take the places of bacteria that reported nothing, and
+    the cells of ``cover`` (one per ``step``) that hold a point are not probed again.
+    """
+    if p.side_probes <= 0:
+        return
+    m = p.agents
+    L0 = Lp[0]
+    R0 = Rp[0]
+    H, W = L0.shape
+    r = p.r_fine
+    step = 2 * r + 2
+    GY, GX = cover.shape
+    cover[:, :] = 0
+    qi = iwork[0]
+    qdir = iwork[1]
+    free = iwork[2]
+    qs = fwork[1]
+    nq = 0
+    nf = 0
+    for i in range(m):
+        if bstate[i] == STATE_REPORTED:
+            cover[min(int(bv[i]) // step, GY - 1), min(int(bu[i]) // step, GX - 1)] = 1
+        else:
+            free[nf] = i
+            nf += 1
+    # the sources, nearest first (the robot passes closest to the sides of the nearest
+    # obstacles, and their sides are the most oblique): by bins of disparity, largest first
+    span = max(p.d_max - p.d_min, 1.0)
+    for bin_ in range(SIDE_BINS - 1, -1, -1):
+        for i in range(m):
+            if bstate[i] == STATE_REPORTED:
+                b = min(max(int((bd[i] - p.d_min) / span * SIDE_BINS), 0), SIDE_BINS - 1)
+                if b == bin_:
+                    qi[nq] = i
+                    qdir[nq] = 0
+                    qs[nq] = 0.0
+                    nq += 1
+    best = small[8:14]
+    xyz = small[5:8]
+    off = max(p.consistency_px, 2)
+    margin = r + off + 2
+    tol = 2.0 * p.receptor_tol  # the colony's receptors' tolerance is in pixels of level 1
+    top = p.levels
+    lw = min(2, p.levels)  # the level of an upright source's first, wide slanted search
+    r_w = p.r_coarse if lw > 0 else r
+    sc_w = 1
+    searches = 0
+    used = 0
+    head = 0
+    found_near = False
+    wide = 0
+    grown = 0
+    while head < nq and grown < 4 * p.side_probes and used < nf:
+        i = qi[head]
+        dirs = qdir[head]
+        s_src = qs[head]
+        head += 1
+        # an upright source probes left and right, up to twice (the first probe may lie across
+        # the crease between its face and the side face); a side-face point probes on in its
+        # own direction, and up and down its column (a vertical plane: the same disparity)
+        n_probe = 4 if dirs == 0 else 3
+        for w in range(n_probe):
+            if dirs == 0:
+                pu = -1 if w < 2 else 1
+                pv = 0
+                k = 1 + (w & 1)
+            else:
+                pu = dirs if w == 0 else 0
+                pv = 0 if w == 0 else (-1 if w == 1 else 1)
+                k = 1
+            if dirs == 0 and k == 1:
+                found_near = False
+            if used >= nf or grown >= 4 * p.side_probes or (dirs == 0 and wide >= p.side_probes):
+                break
+            # a face grows on a grid of ``2 step``
+            u1 = int(round(bu[i])) + pu * (k * step if dirs == 0 else 2 * step)
+            v1 = int(round(bv[i])) + pv * 2 * step
+            if u1 < margin or u1 > W - 1 - margin or v1 < margin or v1 > H - 1 - margin:
+                continue
+            cy = min(v1 // step, GY - 1)
+            cx = min(u1 // step, GX - 1)
+            if cover[cy, cx] != 0:
+                continue
+            lev_b, g = _base_level(Lp, u1, v1, p)
+            if g < p.texture_min:
+                continue
+            du = float(u1) - bu[i]
+            s_lo = s_src - 0.5 * SIDE_SLANT_STEP
+            s_hi = s_src + 0.5 * SIDE_SLANT_STEP
+            d_c = bd[i]
+            if dirs == 0:
+                if k == 2 and found_near:
+                    continue
+                # the upright window matches here already: the source's surface goes on
+                # facing the cameras, and that is the colony's business
+                dc = int(round(bd[i]))
+                n = _ray_scores(L0, R0, u1, v1, p.dv, dc - 2, dc + 2, r, p.mode, scratch, acc)
+                stats[ST_EVALS] += n
+                up = _best_peak(scratch, n)[1]
+                found_near = up >= p.side_similarity
+                if found_near:
+                    continue
+                dlo, dhi = _ray_d_range(float(u1), float(v1), p)
+                reach_px = SIDE_SLANT_MAX * abs(du) + SIDE_BACKGROUND_PX
+                if top > 0:
+                    # a clear upright surface far from any plane through the source (the
+                    # background beside a silhouette): no side face here
+                    d0, s0, uniq = _scan_coarse(Lp, Rp, top, float(u1), float(v1), min(dlo, p.d_guard), dhi, p,
+                                                scratch, acc, stats)
+                    if uniq and s0 >= p.min_similarity and abs(d0 - bd[i]) > reach_px:
+                        continue
+                # every slant through the source's disparity on a coarser level, then the best
+                # on full resolution
+                sc_w = 1 << lw
+                # the side of a convex obstacle recedes from the crease: its disparity falls away
+                # from the source (a slant of the sign opposite to the probe's direction)
+                n = _side_best(Lp[lw], Rp[lw], int(round(_to_level(u1, sc_w))), int(round(_to_level(v1, sc_w))),
+                               int(round(p.dv / sc_w)), bd[i] / sc_w, du / sc_w,
+                               -SIDE_SLANT_MAX if pu > 0 else 0.0, SIDE_SLANT_MAX if pu < 0 else 0.0,
+                               SIDE_SLANT_GRID, False, 2, r_w, p.mode, best)
+                searches += 1
+                wide += 1
+                stats[ST_EVALS] += n
+                if best[0] < p.min_similarity:
+                    continue
+                s_lo = best[2] - 0.5 * SIDE_SLANT_GRID
+                s_hi = best[2] + 0.5 * SIDE_SLANT_GRID
+                d_c = best[1] * sc_w
+            n = _side_best(L0, R0, u1, v1, p.dv, d_c, 0.0 if dirs == 0 else du, s_lo, s_hi, 0.5 * (s_hi - s_lo),
+                           True, 2 if dirs != 0 else sc_w - 1, r, p.mode, best)
+            if dirs != 0:
+                searches += 1
+                grown += 1
+            stats[ST_EVALS] += n
+            sc = best[0]
+            sl = best[2]
+            if sc < p.side_similarity or abs(sl) < SIDE_SLANT_MIN:
+                continue
+            if dirs == 0:
+                # a new face: better than any upright window at this disparity
+                up = LOWEST
+                for t in range(-1, 2):
+                    up = max(up, _slant_score(L0, R0, u1, v1, p.dv, best[1] + t, 0.0, r, p.mode))
+                stats[ST_EVALS] += 3
+                if sc < up + SIDE_GAIN:
+                    continue
+            d = best[1] + _subpixel(best[3], sc, best[4])
+            dlo, dhi = _ray_d_range(float(u1), float(v1), p)
+            if not (dlo - 0.5 <= d <= dhi + 0.5):
+                continue
+            # receptors on the same plane: above and below at the same disparity (a vertical
+            # surface); left and right where the slant puts them, on one line with the centre,
+            # and their slope (the slant measured over 2 ``off``) near the window's
+            ok = True
+            d_l = 0.0
+            for q in range(4):
+                qu = u1 + (off if q == 0 else -off if q == 1 else 0)
+                qv = v1 + (off if q == 2 else -off if q == 3 else 0)
+                d_q = d + sl * (qu - u1)
+                dq, good = _side_receptor(L0, R0, qu, qv, p.dv, d_q, sl, r, p.mode, p.min_similarity)
+                stats[ST_EVALS] += 5
+                if not good:
+                    ok = False
+                    break
+                if q == 0:
+                    d_l = dq
+                elif q == 1:
+                    if abs(d_l + dq - 2.0 * d) > 2.0 * tol or abs((d_l - dq) / (2.0 * off) - sl) > SIDE_SLANT_STEP:
+                        ok = False
+                        break
+                    sl = (d_l - dq) / (2.0 * off)
+                elif abs(dq - d) > tol:
+                    ok = False
+                    break
+            if not ok or abs(sl) < SIDE_SLANT_MIN:
+                continue
+            _xyz(float(u1), float(v1), d, p, xyz)
+            if p.use_floor and xyz[1] < p.floor_y + p.floor_tol:
+                continue
+            conf, _ = _confidence(Lp, Rp, float(u1), float(v1), d, sc, p, lev_b)
+            j = free[used]
+            used += 1
+            bu[j] = u1
+            bv[j] = v1
+            bd[j] = d
+            bsim[j] = sc
+            bfit[j] = conf
+            bstate[j] = STATE_REPORTED
+            work[j, 8] = 0.0
+            cover[cy, cx] = 1
+            qi[nq] = j
+            qdir[nq] = dirs if dirs != 0 else pu
+            qs[nq] = sl
+            nq += 1
+            if dirs == 0:
+                found_near = True  # no second probe on this side
+    stats[ST_SIDE] = used
+
+
 @njit(cache=True, nogil=True, _nrt=False)
 def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren, iwork, fwork,
-            small):
+            small, cover):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
     ``work`` is an ``(agents, 10)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
@@ -805,7 +1120,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     9 the pyramid level of its last whole-ray sensing.
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
-    ``iwork`` ``(3, agents)`` int64, ``fwork`` ``(5, agents)`` float64 and ``small`` ``(8,)``
+    ``iwork`` ``(3, agents)`` int64, ``fwork`` ``(5, agents)`` float64 and ``small`` ``(16,)``
     float64 are scratch (see :class:`EngineBuffers`): the colony allocates nothing.
     """
     np.random.seed(p.seed)
@@ -1042,6 +1357,9 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             bstate[i] = STATE_REJECTED_FINE
     stats[ST_SETTLED] = n_settled
     stats[ST_REPORTED] = n_rep
+    # 5. side faces
+    _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, fwork, cover, small, scratch, acc)
+    stats[ST_REPORTED] += stats[ST_SIDE]
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -1272,7 +1590,17 @@ class EngineBuffers:
         # and the sweep's positions; a few values
         self.iwork = np.zeros((3, agents), np.int64)
         self.fwork = np.zeros((5, agents))
-        self.small = np.zeros(8)
+        self.small = np.zeros(16)
+        self.cover = np.zeros((1, 1), np.uint8)
+
+    def cover_grid(self, shape, params: EngineParams) -> np.ndarray:
+        """The side-face probes' ``(GY, GX)`` uint8 grid over an image of ``shape`` (see
+        :func:`_side_faces`), kept from run to run."""
+        step = 2 * params.r_fine + 2
+        need = (shape[0] // step + 1, shape[1] // step + 1)
+        if self.cover.shape != need:
+            self.cover = np.zeros(need, np.uint8)
+        return self.cover
 
     def ensure(self, agents: int, max_disp_span: int) -> None:
         if agents != self.agents or self.scratch.shape[0] < max_disp_span + 8:
@@ -1285,7 +1613,7 @@ def stats_dict(stats: np.ndarray) -> dict:
             "max_quorum_bacteria": int(stats[ST_QUORUM]), "moved_to_group": int(stats[ST_TO_GROUP]),
             "tumbles": int(stats[ST_TUMBLE]), "settled": int(stats[ST_SETTLED]),
             "reported": int(stats[ST_REPORTED]), "carried_over": int(stats[ST_SEEDED]),
-            "tracked": int(stats[ST_TRACKED])}
+            "tracked": int(stats[ST_TRACKED]), "side_faces": int(stats[ST_SIDE])}
 
 
 _NO_SEEDS = np.zeros((0, 3))
@@ -1302,7 +1630,8 @@ def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers
     seeds = _NO_SEEDS if seeds is None else np.ascontiguousarray(seeds, dtype=np.float64).reshape(-1, 3)
     _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work, buffers.barren, buffers.iwork, buffers.fwork, buffers.small)
+            buffers.work, buffers.barren, buffers.iwork, buffers.fwork, buffers.small,
+            buffers.cover_grid(pyr_left[0].shape, params))
 
 
 def run_scan(left, right, params: EngineParams, buffers: EngineBuffers) -> None:

@@ -169,6 +169,21 @@ class LocatorConfig:
         surface moved) runs the local final tests only (similarity, texture, the fine
         left-right test and the receptors), not the whole-ray ones (uniqueness, the coarse
         left-right test) it passed where it came from; 0 runs them all.
+    side_probes : int
+        Slanted searches a frame for side faces (the bacteria engine; 0, the default: none): from
+        the reported points, probes to the left and right try windows stretched along a
+        vertical plane whose disparity changes along the row, and a face that matches grows
+        across (:func:`quorumstereo.colony._side_faces`). The sides of boxes seen obliquely and
+        the walls the robot drives along change their disparity by up to a pixel per column,
+        which no upright window matches. Each new face costs one search (a face grows on at
+        most ``4 side_probes`` narrower ones); the nearest points are tried first. 8 finds the
+        oblique side of the box in ``tests/test_side_faces.py`` (31 points there instead of 2,
+        none more than 1 px off) at about 0.15 ms a frame in a stream; off by default, as the
+        closed loop on the dev rooms did no better with it (seed 100: 16 goals and 1 room with a
+        contact either way; seed 101: 14 goals, 1 contact room instead of 0). Middlebury's scenes
+        face the cameras: on their ten, 400 searches a frame found 3 points in all.
+    side_similarity : float
+        Least similarity of a side-face point's slanted window (it takes no whole-ray test).
     check_level : int
         Pyramid level of the left-right and receptor tests (capped by ``levels``; the scan
         engine, which has no pyramid, tests at full resolution).
@@ -224,6 +239,8 @@ class LocatorConfig:
     lr_tolerance_px: float = 1.0
     consistency_px: int | None = 6
     check_level: int = 1
+    side_probes: int = 0
+    side_similarity: float = 0.85
     receptor_tolerance_px: float = 0.5
     track_tolerance_px: float = 0.5
     track_local_px: float = 2.0
@@ -257,6 +274,7 @@ class LocatorConfig:
         if self.uniqueness_span_px is not None:
             _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
         _int_in("check_level", self.check_level, 0, 3)
+        _int_in("side_probes", self.side_probes, 0, 100_000)
         if self.consistency_px is not None:
             _int_in("consistency_px", self.consistency_px, 0, 32)
         if self.vertical_offset_px != "auto":
@@ -278,7 +296,7 @@ class LocatorConfig:
             v = self.floor_skip_similarity
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):
                 raise ValueError(f"floor_skip_similarity must be None or in [-1, 1]; got {v!r}")
-        for name in ("min_similarity", "settle_fitness"):
+        for name in ("min_similarity", "settle_fitness", "side_similarity"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [-1, 1]; got {v!r}")

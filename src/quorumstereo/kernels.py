@@ -42,7 +42,7 @@ import math
 import numpy as np
 from numba import njit
 
-__all__ = ["SIM_ZNCC", "SIM_SSD", "SIMILARITIES", "LOWEST", "zncc_ray", "plane_score", "sobel_texture", "ssd_sigma"]
+__all__ = ["SIM_ZNCC", "SIM_SSD", "SIMILARITIES", "LOWEST", "zncc_ray", "plane_score", "slant_score", "sobel_texture", "ssd_sigma"]
 
 SIM_ZNCC = 0
 SIM_SSD = 1
@@ -331,6 +331,62 @@ def _plane_score(L, R, u, v, dv, d_c, slope, r, mode):
     return _finish_score(mode, N, sL, sL2, N * sL2 - sL * sL, sR, sR2, sLR)
 
 
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
+def _slant_score(L, R, u, v, dv, d_c, slant, r, mode):
+    """Similarity of the left window at ``(u, v)`` with a right window stretched along a plane.
+
+    Column ``u + i`` of the window is compared at disparity ``d_c + slant * i``, the right row
+    sampled between pixels by linear interpolation: the disparity of a vertical surface whose
+    disparity changes by ``slant`` per image column (the side of a box seen obliquely, where
+    a square right window mixes the face with what lies beside it). ``slant`` must be below
+    1 (at 1 the right camera sees the surface edge on). Returns ``LOWEST`` when a window
+    leaves either image.
+    """
+    H, W = L.shape
+    vr = v + dv
+    if not (_window_inside(H, W, u, v, r) and vr - r >= 0 and vr + r < H):
+        return LOWEST
+    step = 1.0 - slant
+    x_lo = u - d_c - r * step
+    x_hi = u - d_c + r * step
+    if step <= 0.0 or x_lo < 0.0 or x_hi > W - 2.0:
+        return LOWEST
+    sL = 0.0
+    sL2 = 0.0
+    sR = 0.0
+    sR2 = 0.0
+    sLR = 0.0
+    # row by row (contiguous in both images); the right row's sample positions are the same
+    # in every row
+    ul = np.uint64(u - r)
+    for j in range(-r, r + 1):
+        yl = np.uint64(v + j)
+        yr = np.uint64(vr + j)
+        for i in range(2 * r + 1):
+            x = x_lo + i * step
+            c = np.uint64(int(x))
+            f = x - float(c)
+            a = float(L[yl, ul + np.uint64(i)])
+            b = float(R[yr, c]) + f * (float(R[yr, c + np.uint64(1)]) - float(R[yr, c]))
+            sL += a
+            sL2 += a * a
+            sR += b
+            sR2 += b * b
+            sLR += a * b
+    N = float((2 * r + 1) * (2 * r + 1))
+    return _finish_score(mode, N, sL, sL2, N * sL2 - sL * sL, sR, sR2, sLR)
+
+
+def _mode(similarity: str) -> int:
+    if similarity not in SIMILARITIES:
+        raise ValueError(f"similarity must be one of {sorted(SIMILARITIES)}, got {similarity!r}")
+    return SIMILARITIES[similarity]
+
+
+def _grey(image) -> np.ndarray:
+    return np.ascontiguousarray(image, dtype=np.uint8)
+
+
 def zncc_ray(left, right, u, v, d_lo, d_hi, *, radius=4, dv=0, similarity="zncc"):
     """Similarity of the left window at ``(u, v)`` with the right image along its ray.
 
@@ -361,15 +417,13 @@ def zncc_ray(left, right, u, v, d_lo, d_hi, *, radius=4, dv=0, similarity="zncc"
     >>> int(np.argmax(zncc_ray(left, right, 40, 20, 0, 10)))
     5
     """
-    if similarity not in SIMILARITIES:
-        raise ValueError(f"similarity must be one of {sorted(SIMILARITIES)}, got {similarity!r}")
-    left = np.ascontiguousarray(left, dtype=np.uint8)
-    right = np.ascontiguousarray(right, dtype=np.uint8)
+    mode = _mode(similarity)
+    left, right = _grey(left), _grey(right)
     n = int(d_hi) - int(d_lo) + 1
     out = np.empty(max(n, 0), np.float64)
     acc = np.empty((3, max(n, 1) + 2 * int(radius)), np.float32)
     _ray_scores(left, right, int(u), int(v), int(dv), int(d_lo), int(d_hi), int(radius),
-                SIMILARITIES[similarity], out, acc)
+                mode, out, acc)
     return out
 
 
@@ -396,11 +450,50 @@ def plane_score(left, right, u, v, disparity_px, slope_px_per_row, *, radius=4, 
     float
         The similarity, ``LOWEST`` where a window leaves either image.
     """
-    if similarity not in SIMILARITIES:
-        raise ValueError(f"similarity must be one of {sorted(SIMILARITIES)}, got {similarity!r}")
-    return float(_plane_score(np.ascontiguousarray(left, dtype=np.uint8), np.ascontiguousarray(right, dtype=np.uint8),
-                              int(u), int(v), int(dv), float(disparity_px), float(slope_px_per_row), int(radius),
-                              SIMILARITIES[similarity]))
+    return float(_plane_score(_grey(left), _grey(right), int(u), int(v), int(dv), float(disparity_px),
+                              float(slope_px_per_row), int(radius), _mode(similarity)))
+
+
+def slant_score(left, right, u, v, disparity_px, slant_px_per_col, *, radius=4, dv=0, similarity="zncc"):
+    """Similarity of the left window at ``(u, v)`` with the right window of a vertical plane.
+
+    Column ``u + i`` of the window is matched at disparity ``disparity_px + slant_px_per_col
+    * i``, the right image interpolated linearly between pixels: the disparity of a vertical
+    surface seen obliquely (a rectified, level rig sees a vertical plane's disparity change
+    along the rows only, by ``baseline * n_x / distance`` per column for a plane of unit normal
+    ``n`` at ``distance`` from the left camera).
+
+    Parameters
+    ----------
+    left, right : (H, W) uint8 ndarray
+    u, v : int
+        Left pixel (column, row).
+    disparity_px : float
+        Disparity of the plane at column ``u``.
+    slant_px_per_col : float
+        Change of the plane's disparity per image column, below 1.
+    radius, dv, similarity
+        As in :func:`zncc_ray`.
+
+    Returns
+    -------
+    float
+        The similarity, ``LOWEST`` where a window leaves either image.
+
+    Examples
+    --------
+    >>> rng = np.random.default_rng(0)
+    >>> right = rng.integers(0, 256, (40, 200), dtype=np.uint8)
+    >>> cols = np.arange(200) - 10 - 0.5 * (np.arange(200) - 100)  # disparity 10 + 0.5 (u - 100)
+    >>> left = np.stack([np.interp(cols, np.arange(200), row) for row in right.astype(float)]).astype(np.uint8)
+    >>> round(slant_score(left, right, 100, 20, 10.0, 0.5), 2) > round(slant_score(left, right, 100, 20, 10.0, 0.0), 2)
+    True
+    """
+    mode = _mode(similarity)
+    if not slant_px_per_col < 1.0:
+        raise ValueError(f"slant_px_per_col must be below 1 (edge on to the right camera), got {slant_px_per_col!r}")
+    return float(_slant_score(_grey(left), _grey(right), int(u), int(v), int(dv), float(disparity_px),
+                              float(slant_px_per_col), int(radius), mode))
 
 
 def sobel_texture(image, u, v):

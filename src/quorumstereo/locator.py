@@ -104,7 +104,9 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         repel=float(config.barren_repulsion), flat_std=float(config.flat_receptor_std),
         edge_recruit=bool(config.edge_recruitment), p_entry=0.0, entry_strip=float(config.entry_strip_px),
         receptor_half_u=3,
-        base_max=int(min(config.base_levels, max(min(levels - 1, 2), 0))) if config.engine == "bacteria" else 0)
+        base_max=int(min(config.base_levels, max(min(levels - 1, 2), 0))) if config.engine == "bacteria" else 0,
+        side_probes=int(config.side_probes) if config.engine == "bacteria" else 0,
+        side_similarity=float(config.side_similarity))
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,
