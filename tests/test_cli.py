@@ -66,6 +66,7 @@ def bad_inputs(tmp_path):
     ("junk", "cannot decode image"),
     ("depth", "0 < near < far"),
     ("window", "window sizes must be odd"),
+    ("side", "side_probes must be an integer"),
 ])
 def test_bad_input_exits_2_with_one_line(bad_inputs, capsys, case, match):
     L, R, C = ARTL / "im0.png", ARTL / "im1.png", ARTL / "calib.txt"
@@ -84,6 +85,8 @@ def test_bad_input_exits_2_with_one_line(bad_inputs, capsys, case, match):
         extra = ["--depth-range", "3", "1"]
     elif case == "window":
         extra = ["--window", "8"]
+    elif case == "side":
+        extra = ["--side-probes", "-1"]
     code, out, err = run(["locate", L, R, "--calib", C, *extra], capsys)
     assert code == 2
     lines = err.strip().splitlines()

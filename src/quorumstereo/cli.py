@@ -329,6 +329,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--max-steps", type=_positive_int, default=600)
     p.add_argument("--workers", type=_positive_int, default=1)
     p.add_argument("--agents", type=_positive_int)
+    p.add_argument("--side-probes", type=int, dest="side_probes", metavar="N",
+                   help="slanted searches a frame for obliquely seen sides of obstacles (default 0: none)")
     p.add_argument("--json", dest="json_out", metavar="PATH")
     p.add_argument("--quiet", action="store_true")
 
@@ -434,7 +436,8 @@ def _dispatch(args) -> int:
         return command_simulate(rooms=args.rooms, seed=args.seed, moving=args.moving, video=args.video,
                                 engine=args.engine, rig=args.rig, max_steps=args.max_steps, size=args.size,
                                 workers=args.workers, compare_stereobm=args.compare_stereobm,
-                                static=tuple(args.static), agents=args.agents, video_rooms=args.video_rooms,
+                                static=tuple(args.static), agents=args.agents, side_probes=args.side_probes,
+                                video_rooms=args.video_rooms,
                                 json_out=args.json_out, quiet=args.quiet)
     if cmd == "calibrate":
         from .calibration import command_calibrate

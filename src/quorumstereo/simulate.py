@@ -1406,7 +1406,8 @@ def _parse_size(size) -> tuple[int, int] | None:
 def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: str | None = None,
                      engine: str = "bacteria", rig: str | None = None, max_steps: int = 600,
                      size=None, workers: int = 1, compare_stereobm: bool = False, static=(3, 8),
-                     agents: int | None = None, video_rooms: int = 1, json_out: str | None = None,
+                     agents: int | None = None, side_probes: int | None = None, video_rooms: int = 1,
+                     json_out: str | None = None,
                      quiet: bool = False) -> int:
     """``quorumstereo simulate``: drive random rooms and print (and write) the results.
 
@@ -1435,6 +1436,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         Range of static obstacles per room.
     agents : int, optional
         Population of the colony.
+    side_probes : int, optional
+        The colony's side-face searches a frame (``LocatorConfig.side_probes``; default 0).
     json_out : str, optional
         Per-room results and the summaries, as JSON (``-``: stdout).
     quiet : bool
@@ -1459,7 +1462,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         the_rig = the_rig.scaled(*wh)
     if video is not None and Path(video).suffix.lower() not in (".mp4", ".avi", ".gif"):
         raise ValueError(f"{video}: the animation must be .mp4, .avi or .gif")
-    lcfg = LocatorConfig() if agents is None else LocatorConfig(agents=agents)
+    lcfg = LocatorConfig(**{k: v for k, v in (("agents", agents), ("side_probes", side_probes)) if v is not None})
     engines = [engine] + (["stereobm"] if compare_stereobm and engine != "stereobm" else [])
     prog = None if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
