@@ -78,7 +78,8 @@ def _oblique_points(res, pair, rig):
     slope[:, 3:-3] = (d_true[:, 6:] - d_true[:, :-6]) / 6.0
     u = np.round(res.uv[:, 0]).astype(int)
     v = np.round(res.uv[:, 1]).astype(int)
-    on_side = (np.abs(slope[v, u]) >= 0.5) & (pair.label[v, u] == 3)
+    # on a face slanted 0.5 to 1 px a column (steeper: a finite difference across a depth edge)
+    on_side = (np.abs(slope[v, u]) >= 0.5) & (np.abs(slope[v, u]) <= 1.0) & (pair.label[v, u] == 3)
     return on_side, np.abs(res.disparity - d_true[v, u])
 
 
@@ -111,3 +112,17 @@ def test_side_probes_must_be_a_count():
         qs.LocatorConfig(side_probes=-1)
     with pytest.raises(ValueError, match="side_similarity"):
         qs.LocatorConfig(side_similarity=1.5)
+
+
+@pytest.mark.parametrize("levels", [0, 2])
+def test_side_faces_on_shallower_pyramids(oblique, levels):
+    # the wide search runs on level 2, or on the coarsest level there is; the colony runs as it
+    # would without side faces, and the points they add lie on the side, within 1 px
+    rig, pair = oblique
+    plain = qs.locate(pair.left, pair.right, rig, seed=4, levels=levels)
+    res = qs.locate(pair.left, pair.right, rig, seed=4, side_probes=8, levels=levels)
+    before = {tuple(p) for p in plain.uv}
+    added = np.array([tuple(p) not in before for p in res.uv])
+    assert added.sum() == res.stats["side_faces"] >= 5
+    on_side, err = _oblique_points(res, pair, rig)
+    assert np.all(on_side[added]) and np.all(err[added] <= 1.0)

@@ -1019,7 +1019,7 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
                     # background beside a silhouette): no side face here
                     d0, s0, uniq = _scan_coarse(Lp, Rp, top, float(u1), float(v1), min(dlo, p.d_guard), dhi, p,
                                                 scratch, acc, stats)
-                    if uniq and s0 >= p.min_similarity and abs(d0 - bd[i]) > reach_px:
+                    if uniq and s0 >= p.side_similarity and abs(d0 - bd[i]) > reach_px:
                         continue
                 # every slant through the source's disparity on a coarser level, then the best
                 # on full resolution
@@ -1039,7 +1039,7 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
                 s_hi = best[2] + 0.5 * SIDE_SLANT_GRID
                 d_c = best[1] * sc_w
             n = _side_best(L0, R0, u1, v1, p.dv, d_c, 0.0 if dirs == 0 else du, s_lo, s_hi, 0.5 * (s_hi - s_lo),
-                           True, 2 if dirs != 0 else sc_w - 1, r, p.mode, best)
+                           True, 2 if dirs != 0 else max(1, sc_w - 1), r, p.mode, best)
             if dirs != 0:
                 searches += 1
                 grown += 1
