@@ -956,7 +956,6 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
     lw = min(2, p.levels)  # the level of an upright source's first, wide slanted search
     r_w = p.r_coarse if lw > 0 else r
     sc_w = 1
-    searches = 0
     used = 0
     head = 0
     found_near = False
@@ -1030,7 +1029,6 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
                                int(round(p.dv / sc_w)), bd[i] / sc_w, du / sc_w,
                                -SIDE_SLANT_MAX if pu > 0 else 0.0, SIDE_SLANT_MAX if pu < 0 else 0.0,
                                SIDE_SLANT_GRID, False, 2, r_w, p.mode, best)
-                searches += 1
                 wide += 1
                 stats[ST_EVALS] += n
                 if best[0] < p.min_similarity:
@@ -1041,7 +1039,6 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
             n = _side_best(L0, R0, u1, v1, p.dv, d_c, 0.0 if dirs == 0 else du, s_lo, s_hi, 0.5 * (s_hi - s_lo),
                            True, 2 if dirs != 0 else max(1, sc_w - 1), r, p.mode, best)
             if dirs != 0:
-                searches += 1
                 grown += 1
             stats[ST_EVALS] += n
             sc = best[0]
