@@ -815,6 +815,31 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _slant_peak(L0, R0, u, v, dv, lo, hi, sl, r, mode):
+    """The windows at slant ``sl`` and the integer disparities ``lo .. hi`` at ``(u, v)``:
+    ``(score, disparity, score at disparity - 1, at + 1)`` of the first best interior peak
+    (score :data:`LOWEST` when there is none), and the best score of all."""
+    sm = _slant_score(L0, R0, u, v, dv, float(lo), sl, r, mode)
+    s0 = _slant_score(L0, R0, u, v, dv, float(lo + 1), sl, r, mode)
+    top = max(sm, s0)
+    bs = LOWEST
+    bd = 0
+    bm = LOWEST
+    bp = LOWEST
+    for c in range(lo + 1, hi):
+        sp = _slant_score(L0, R0, u, v, dv, float(c + 1), sl, r, mode)
+        top = max(top, sp)
+        if s0 > bs and sm > LOWEST and sp > LOWEST and s0 >= sm and s0 >= sp:
+            bs = s0
+            bd = c
+            bm = sm
+            bp = sp
+        sm = s0
+        s0 = sp
+    return bs, bd, bm, bp, top
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _side_best(L0, R0, u, v, dv, d_src, du, s_lo, s_hi, s_step, through, half, r, mode, best):
     """Best slanted match at ``(u, v)`` over slants ``s_lo .. s_hi`` (step ``s_step``, within
     ``+-SIDE_SLANT_MAX``) and the integer disparities within ``half`` px of ``d_src + s * du``, the
@@ -831,31 +856,22 @@ def _side_best(L0, R0, u, v, dv, d_src, du, s_lo, s_hi, s_step, through, half, r
         sl = s_lo + k * s_step
         if abs(sl) > SIDE_SLANT_MAX + 1e-9:
             continue
-        upright = abs(sl) < 1e-9
         d_far = d_src + sl * du
         lo = int(round(d_far)) - half
         hi = int(round(d_far)) + half
         if not through:
             lo = min(lo, int(round(d_src)) - half)
             hi = max(hi, int(round(d_src)) + half)
-        sm = _slant_score(L0, R0, u, v, dv, float(lo), sl, r, mode)
-        s0 = _slant_score(L0, R0, u, v, dv, float(lo + 1), sl, r, mode)
-        n += 2
-        if upright:
-            best[5] = max(best[5], sm, s0)
-        for c in range(lo + 1, hi):
-            sp = _slant_score(L0, R0, u, v, dv, float(c + 1), sl, r, mode)
-            n += 1
-            if upright:
-                best[5] = max(best[5], sp)
-            if s0 > best[0] and sm > LOWEST and sp > LOWEST and s0 >= sm and s0 >= sp:
-                best[0] = s0
-                best[1] = c
-                best[2] = sl
-                best[3] = sm
-                best[4] = sp
-            sm = s0
-            s0 = sp
+        sc, d, sm, sp, top = _slant_peak(L0, R0, u, v, dv, lo, hi, sl, r, mode)
+        n += hi - lo + 1
+        if abs(sl) < 1e-9:
+            best[5] = max(best[5], top)
+        if sc > best[0]:
+            best[0] = sc
+            best[1] = d
+            best[2] = sl
+            best[3] = sm
+            best[4] = sp
     return n
 
 
@@ -864,18 +880,10 @@ def _side_receptor(L0, R0, u, v, dv, d_pred, sl, r, mode, floor_s):
     """Sub-pixel disparity of the slanted plane's best match within 2 px of ``d_pred`` at
     ``(u, v)``, and whether it is an interior peak of at least ``floor_s``."""
     dc = int(round(d_pred))
-    sm = _slant_score(L0, R0, u, v, dv, float(dc - 2), sl, r, mode)
-    s0 = _slant_score(L0, R0, u, v, dv, float(dc - 1), sl, r, mode)
-    bs = LOWEST
-    bd = 0.0
-    for c in range(dc - 1, dc + 2):
-        sp = _slant_score(L0, R0, u, v, dv, float(c + 1), sl, r, mode)
-        if s0 > bs and sm > LOWEST and sp > LOWEST and s0 >= sm and s0 >= sp:
-            bs = s0
-            bd = c + _subpixel(sm, s0, sp)
-        sm = s0
-        s0 = sp
-    return bd, bs >= floor_s
+    sc, d, sm, sp, _ = _slant_peak(L0, R0, u, v, dv, dc - 2, dc + 2, sl, r, mode)
+    if sc <= LOWEST:
+        return 0.0, False
+    return d + _subpixel(sm, sc, sp), sc >= floor_s
 
 
 @njit(cache=True, nogil=True, _nrt=False)
