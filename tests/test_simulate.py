@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from quorumstereo import synth
+from quorumstereo.policy import PolicyConfig
 from quorumstereo.rig import StereoRig
 from quorumstereo.simulate import (GroundTruthDetector, Mover, ObstacleMemory, Room, Shape, StereoBMDetector,
                                    clearance,
@@ -219,6 +220,20 @@ def test_closed_loop_with_perfect_perception():
     assert res.reasons.get("avoid", 0) > 0
 
 
+def test_closed_loop_with_the_arc_controller():
+    # the same two rooms as the bacteria's closed loop, perfect perception, the sampled arcs
+    rig = StereoRig.seed().scaled(320, 240)
+    rooms = [_hand_made_room(0, [synth.Box(0.0, 1.9, (0.6, 0.7, 0.4))]),
+             _hand_made_room(1, [synth.Cylinder(-0.7, 1.6, 0.25, 0.8), synth.Box(0.75, 2.4, (0.5, 0.8, 0.5), 30.0)],
+                             goal=(0.3, 3.8))]
+    for room in rooms:
+        res = simulate_room(room, rig=rig, engine="truth", max_steps=300, policy_config=PolicyConfig(controller="arcs"))
+        assert res.reached and res.collisions == 0 and res.min_clearance_m > 0, res
+        assert res.path_length_m >= math.hypot(*room.goal_xz) - 0.35
+        if room.index == 0:  # the box stands on the straight way: it went round it
+            assert res.path_length_m > math.hypot(*room.goal_xz) - 0.3 + 0.05 and res.min_clearance_m < 0.5
+
+
 def test_command_simulate_errors():
     with pytest.raises(ValueError, match="engine"):
         command_simulate(rooms=1, engine="sgbm")
@@ -228,13 +243,14 @@ def test_command_simulate_errors():
         command_simulate(rooms=1, size="320by240")
     with pytest.raises(ValueError, match=r"\.mp4, \.avi or \.gif"):
         command_simulate(rooms=1, video="out.mkv")
+    with pytest.raises(ValueError, match="controller must be one of headings, arcs"):
+        command_simulate(rooms=1, controller="dwa")
 
 
 def test_reached_is_judged_on_the_true_pose():
     # a policy that believes the goal reached 1 m short of it: it stops there; the truth is not the goal
     rig = StereoRig.seed().scaled(160, 120)
     room = _hand_made_room(5, [], goal=(0.0, 2.2))
-    from quorumstereo.policy import PolicyConfig
 
     res = simulate_room(room, rig=rig, max_steps=150, stream=False, policy_config=PolicyConfig(goal_tolerance_m=1.0))
     assert not res.reached and res.believed_reached

@@ -331,6 +331,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--agents", type=_positive_int)
     p.add_argument("--side-probes", type=int, dest="side_probes", metavar="N",
                    help="slanted searches a frame for obliquely seen sides of obstacles (default 0: none)")
+    p.add_argument("--controller", default="headings", metavar="headings|arcs",
+                   help="the policy's controller: corridor headings (default) or sampled arcs scored by the route")
     p.add_argument("--json", dest="json_out", metavar="PATH")
     p.add_argument("--quiet", action="store_true")
 
@@ -437,7 +439,7 @@ def _dispatch(args) -> int:
                                 engine=args.engine, rig=args.rig, max_steps=args.max_steps, size=args.size,
                                 workers=args.workers, compare_stereobm=args.compare_stereobm,
                                 static=tuple(args.static), agents=args.agents, side_probes=args.side_probes,
-                                video_rooms=args.video_rooms,
+                                video_rooms=args.video_rooms, controller=args.controller,
                                 json_out=args.json_out, quiet=args.quiet)
     if cmd == "calibrate":
         from .calibration import command_calibrate

@@ -66,6 +66,10 @@ __all__ = ["PolicyConfig", "Command", "Reason", "SafetyStatus", "MotionPolicy", 
 
 #: Discrete actions, for robots that only know a few moves.
 ACTIONS = ("forward", "turn_left", "turn_right", "stop", "back_off")
+#: How :class:`MotionPolicy` picks its command with a pose and a goal point: ``headings`` (the
+#: corridor search of :func:`decide`, steered by the goal's bearing or the route's next point)
+#: or ``arcs`` (the sampled arcs of :func:`_arc_decide`, scored by the route's cost to go).
+CONTROLLERS = ("headings", "arcs")
 #: Kinds of :class:`Reason`.
 REASONS = ("goal_reached", "clear", "slow", "avoid", "blocked", "stop", "back_off")
 
@@ -212,6 +216,13 @@ class PolicyConfig:
         segment reaches without entering the clearance, the one of least length plus cost to
         go (:meth:`quorumstereo.planner.Plan.carrot`); a heading then need only be free to that
         point (at least 0.5 m) to be admitted.
+    controller : {"headings", "arcs"}
+        How :class:`MotionPolicy` picks its command when it has a pose and a goal point.
+        ``"headings"`` (the default): the corridor search of :func:`decide`, steered by the
+        goal's straight bearing, or by the route once ``plan_when_stuck_s`` has passed.
+        ``"arcs"``: the route is planned from the start, and a fan of arcs (speed, turn rate)
+        is scored by the route's cost to go at their ends (:func:`_arc_decide`, which keeps the
+        stop rule); the escape rule stays, and without a route it falls back to the headings.
     """
 
     robot_width_m: float = 0.40
@@ -250,10 +261,13 @@ class PolicyConfig:
     plan_clearance_m: float = 0.25
     plan_comfort_m: float = 0.45
     plan_lookahead_m: float = 1.2
+    controller: str = "headings"
 
     def __post_init__(self) -> None:
+        if self.controller not in CONTROLLERS:
+            raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {self.controller!r}")
         for f in fields(self):
-            if f.name == "goal_xz_m":
+            if f.name in ("goal_xz_m", "controller"):
                 continue
             positive = f.name not in ("goal_bearing_rad", "floor_tolerance_m", "safety_margin_m", "shortfall_weight",
                                       "hysteresis_deg", "back_off_distance_m", "side_zone_m", "narrow_margin_m",
@@ -639,6 +653,210 @@ def _arc_safe_speed(xz: np.ndarray, v: float, w: float, cfg: PolicyConfig) -> tu
     return 0.0, first_bad
 
 
+#: Forward speeds (shares of ``max_linear_mps``) and turn rates (shares of ``max_angular_rps``)
+#: the arc controller samples: every pair is one arc.
+_ARC_V = (0.0, 0.25, 0.5, 0.75, 1.0)
+_ARC_W = tuple(np.linspace(-1.0, 1.0, 13))
+#: Cost of the arc controller, in metres of route: per radian between an arc's final heading
+#: and the bearing from its end of the route's point :data:`_ARC_HEADING_NEAR_M` further on
+#: (in full when that point lies that far from the end, less when nearer), per m/s of forward
+#: speed (a gain: moving on beats waiting where the route's field is flat), and for turning the
+#: other way than the last command.
+_ARC_HEADING_M = 0.3
+_ARC_HEADING_NEAR_M = 0.5
+_ARC_SPEED_S = 0.2
+_ARC_FLIP_M = 0.05
+#: Cost to go of an arc that ends where the route has none (deep in the clearance of a known
+#: point, or off its grid): worse than any route, less so the further from the points it ends.
+_ARC_NO_ROUTE = 1e3
+#: How far (cells) and at what cost per cell (cell lengths) :func:`_arc_field` carries the
+#: route's cost to go into its lethal zone.
+_ARC_LETHAL_CELLS = 6
+_ARC_LETHAL_STEP = 5.0
+
+
+def _arc_field(plan) -> np.ndarray:
+    """The route's cost to go in metres (the plan's field counts cell lengths), carried into the
+    lethal zone around the known points: a cell there costs what its cheapest neighbour costs plus
+    :data:`_ARC_LETHAL_STEP` cell lengths, up to :data:`_ARC_LETHAL_CELLS` cells deep; ``inf``
+    beyond and where the goal cannot be reached.
+
+    The arcs keep their own clearance (:func:`_arc_decide`); the route's lethal zone is a grid's
+    (cell centres, a few centimetres off the points), so an arc that keeps clear may end in it, and
+    a robot that stands near something stands in it: there the field still leads out and on.
+    """
+    import cv2
+
+    c = plan._cell
+    f = np.where(np.isfinite(plan._field), plan._field * c, 1e9).astype(np.float32)
+    kernel = np.ones((3, 3), np.uint8)
+    for _ in range(_ARC_LETHAL_CELLS):
+        f = np.minimum(f, cv2.erode(f, kernel) + np.float32(_ARC_LETHAL_STEP * c))
+    return np.where(f < 1e8, f.astype(np.float64), np.inf)
+
+
+def _field_at(field_m: np.ndarray, plan, world_xz: np.ndarray) -> float:
+    """``field_m`` (:func:`_arc_field`) at a world point ``(x, z)``; ``inf`` off the plan's grid."""
+    nx, nz = field_m.shape
+    i = int(math.floor((world_xz[0] - plan._origin[0]) / plan._cell))
+    j = int(math.floor((world_xz[1] - plan._origin[1]) / plan._cell))
+    if i < 0 or j < 0 or i >= nx or j >= nz:
+        return math.inf
+    return float(field_m[i, j])
+
+
+def _segment_clear(xz: np.ndarray, bearing: float, length: float, keep: float) -> bool:
+    """Whether the segment from the rig origin along ``bearing`` (rig frame) for ``length`` keeps
+    ``keep`` from every point of ``xz``."""
+    if xz.shape[0] == 0:
+        return True
+    d = np.array([-math.sin(bearing), math.cos(bearing)])
+    t = np.clip(xz @ d, 0.0, length)
+    return bool(np.hypot(xz[:, 0] - t * d[0], xz[:, 1] - t * d[1]).min() >= keep)
+
+
+def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.ndarray, *,
+                field_m: np.ndarray | None = None, previous_w: float | None = None, t_ns: int | None = None,
+                route_note: str | None = None) -> Command | None:
+    """The arc controller: the best of a fan of arcs ``(v, w)``, scored by the route's cost to go.
+
+    Each pair of :data:`_ARC_V` x :data:`_ARC_W` is driven (in thought) for ``arc_horizon_s``.
+    An arc that moves is out when a known point lies within ``stop_distance_m`` and within the
+    robot's half-width of its mean heading (it would drive into it: the stop rule of
+    :func:`decide`); when it comes nearer a known point than ``robot_width_m / 2 +
+    arc_margin_m`` (or nearer than it is already, for a point nearer than that); or when it is
+    faster than the clearance it keeps allows (full speed ``side_zone_m`` clear of that
+    distance, 40 % at it: the slow-down of :func:`decide`). The others cost the route's cost to
+    go at their end (:func:`_arc_field`: metres of path to the goal, more near obstacles; in the
+    goal's disc, the straight distance to the goal), plus :data:`_ARC_HEADING_M` per radian
+    between their final heading and the bearing, from their end, of the route's point
+    :data:`_ARC_HEADING_NEAR_M` further on than the path point nearest their end (the goal itself
+    when it is within ``plan_lookahead_m`` and the way there is clear), less
+    :data:`_ARC_SPEED_S` per m/s, plus :data:`_ARC_FLIP_M` for turning the other way than the
+    last command: the cheapest is driven.
+    Turning in place costs the cost to go where the robot stands, so it wins when no arc that
+    moves leads nearer the goal, and it turns the robot towards the way the route goes: a
+    differential drive lines up with a gap before it enters it. Returns ``None`` when the plan
+    has no route (the caller falls back to :func:`decide`).
+    """
+    if plan is None or not plan.found or plan._field is None or cfg.goal_xz_m is None:
+        return None
+    if field_m is None:
+        field_m = _arc_field(plan)
+    safety = _safety_from_xz(xz, tag, cfg)
+    theta_goal, goal_dist = goal_bearing(cfg.goal_xz_m, T)
+    if goal_dist <= cfg.goal_tolerance_m:
+        r = Reason("goal_reached", f"goal reached ({goal_dist:.2f} m away)", heading_rad=0.0,
+                   goal_bearing_rad=theta_goal, distance_m=goal_dist)
+        return Command(0.0, 0.0, "stop", r, safety, 0.0, t_ns)
+    pos = T[[0, 2], 3]
+    ex, ez = T[[0, 2], 0], T[[0, 2], 2]  # the rig's x and z axes in the world's (x, z)
+    goal = np.asarray(cfg.goal_xz_m, dtype=np.float64)
+    tol = max(cfg.goal_tolerance_m, plan._cell)
+    keep = 0.5 * cfg.robot_width_m + cfg.arc_margin_m
+    carrot = plan.carrot(pos, cfg.plan_lookahead_m)
+    direct = goal_dist <= cfg.plan_lookahead_m and _segment_clear(xz, theta_goal, goal_dist, keep)
+    if direct:
+        carrot = goal  # in reach, and the way there is clear: the goal itself
+    path = plan.path_xz
+    along = np.r_[0.0, np.cumsum(np.hypot(*np.diff(path, axis=0).T))] if path.shape[0] > 1 else np.zeros(path.shape[0])
+    horizon = cfg.arc_horizon_s if cfg.arc_horizon_s > 0 else 1.0
+    ts = np.linspace(horizon / 10, horizon, 10)
+    vmax, wmax = cfg.max_linear_mps, cfg.max_angular_rps
+    d0 = np.hypot(xz[:, 0], xz[:, 1]) if xz.shape[0] else np.zeros(0)
+    near = np.flatnonzero(d0 < vmax * horizon + keep + cfg.side_zone_m)
+    P = xz[near]
+    allowed = np.minimum(d0[near], keep) - 1e-3
+    here = float(d0.min()) - keep if d0.size else math.inf
+    zone = max(cfg.side_zone_m, 1e-6)
+    # the stop rule of decide: nothing within stop_distance_m in the robot's own width along the
+    # arc's mean heading lets it move forward (into it); beside that, the arc's clearance decides
+    c_stop = 0.5 * cfg.robot_width_m
+    free_stop, _ = _free_distances(xz, 0.5 * horizon * wmax * np.asarray(_ARC_W), c_stop, cfg.stop_distance_m)
+    best = None
+    for vs in _ARC_V:
+        for k_w, ws in enumerate(_ARC_W):
+            v, w = vs * vmax, ws * wmax
+            if v > 0:
+                if free_stop[k_w] < cfg.stop_distance_m - 1e-9:
+                    continue
+                C = _arc_points(v, w, ts)
+                if P.shape[0]:
+                    d = np.hypot(C[:, None, 0] - P[None, :, 0], C[:, None, 1] - P[None, :, 1])
+                    if (d < allowed[None, :]).any():
+                        continue
+                    dmin = d.min(axis=0)
+                    j = int(np.argmin(dmin))
+                    clr, j_lim = float(dmin[j]) - keep, int(near[j])
+                else:
+                    clr, j_lim = math.inf, -1
+                if v > vmax * (0.4 + 0.6 * min(1.0, max(0.0, clr / zone))) + 1e-9:
+                    continue
+                end = C[-1]
+            else:
+                end = np.zeros(2)
+                clr = here
+                j_lim = int(np.argmin(d0)) if d0.size else -1
+            phi = w * horizon
+            end_w = pos + end[0] * ex + end[1] * ez
+            f_end = _field_at(field_m, plan, end_w)
+            if not math.isfinite(f_end):
+                f_end = _ARC_NO_ROUTE - min(clr, 1.0)
+            else:
+                # the field is 0 all over the planner's goal disc: there the straight distance to
+                # the goal point decides (beyond it, a constant)
+                f_end += min(float(math.hypot(*(goal - end_w))), tol)
+            # where the route goes from the arc's end: its point _ARC_HEADING_NEAR_M further on
+            # from the path point nearest the end (the goal itself when it is in clear reach)
+            if direct or path.shape[0] < 2:
+                aim = carrot
+            else:
+                k = int(np.argmin(np.hypot(path[:, 0] - end_w[0], path[:, 1] - end_w[1])))
+                m = min(int(np.searchsorted(along, along[k] + _ARC_HEADING_NEAR_M)), path.shape[0] - 1)
+                aim = path[m]
+            rel = aim - end_w
+            dist = float(math.hypot(*rel))
+            b = math.atan2(-(rel @ ex), rel @ ez) if dist > 1e-9 else phi
+            err = abs(float(_wrap(b - phi)))
+            cost = f_end + _ARC_HEADING_M * err * min(1.0, dist / _ARC_HEADING_NEAR_M) ** 2 - _ARC_SPEED_S * v
+            if previous_w is not None and w * previous_w < 0:
+                cost += _ARC_FLIP_M
+            if best is None or cost < best[0] - 1e-12:
+                best = (cost, v, w, clr, j_lim, f_end)
+    cost, v, w, clr, j_lim, f_end = best
+    f_here = _field_at(field_m, plan, pos)
+    b_carrot, _ = goal_bearing(carrot, T)
+    if v < 0:
+        action = "back_off"
+    elif v > 0 and abs(w) * horizon < math.radians(cfg.forward_action_deg):
+        action = "forward"
+    elif abs(w) > 1e-9:
+        action = "turn_left" if w > 0 else "turn_right"
+    else:
+        action = "stop"
+    t = int(tag[j_lim]) if j_lim >= 0 and math.isfinite(clr) else None
+    near_txt = "" if t is None else f"; {_what(t)} {max(clr + keep, 0.0):.2f} m away"
+    to_go = f"{f_here:.2f}" if math.isfinite(f_here) else "-"
+    arc = f"arc {v:.2f} m/s, {w:+.2f} rad/s: route {to_go} -> {f_end:.2f} m to go"
+    if v <= 0:
+        kind = "stop"
+        turn = f"turning {'left' if w > 0 else 'right'} in place" if abs(w) > 1e-12 else "waiting"
+        text = f"{turn} (route {_deg(b_carrot)}): no arc that moves leads nearer the goal" + near_txt
+    elif v < vmax - 1e-9:
+        kind = "slow"
+        text = f"slowing to {100 * v / vmax:.0f}%: {arc}" + near_txt
+    else:
+        kind = "avoid" if plan.detour else "clear"
+        text = arc + near_txt
+    reason = Reason(kind, text, obstacle_id=t if t is not None and t >= 0 else None,
+                    source=None if t is None else _source(t),
+                    distance_m=None if t is None else float(clr + keep), heading_rad=float(b_carrot),
+                    goal_bearing_rad=float(b_carrot), route=route_note)
+    if route_note is not None:
+        reason = replace(reason, text=f"{route_note}; {reason.text}")
+    return Command(float(v), float(w), action, reason, safety, float(b_carrot), t_ns)
+
+
 def decide(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=None, map_xz=None,
            config: PolicyConfig | None = None, goal_bearing_rad: float | None = None, T_world_rig=None,
            previous_heading_rad: float | None = None, t_ns: int | None = None) -> Command:
@@ -921,6 +1139,7 @@ class MotionPolicy:
         self._plan_t = None
         self._route_on = False  # following a route (after no progress by the straight bearing)
         self._progress = None  # (least straight distance to the goal so far, time it was reached)
+        self._arc_field = (None, None)  # (the plan, its cost to go for the arcs: _arc_field)
 
     @property
     def plan(self):
@@ -1037,15 +1256,26 @@ class MotionPolicy:
         cfg = self.config
         xz, tag = obstacle_points_xz(obstacles, points=points, point_obstacle=point_obstacle, map_xz=map_xz,
                                      config=cfg)
+        arcs = False
         if yaw is not None and goal_bearing_rad is None and cfg.goal_xz_m is not None:
             t_s = None if t_ns is None else int(t_ns) * 1e-9
+            arcs = cfg.controller == "arcs"
+            if arcs:
+                self._route_on = True  # the arcs are scored by the route's cost to go: from the start
             route = self._route(xz, tag, T, t_s)
             if t_s is not None and cfg.stuck_time_s > 0:
                 escape = self._escape_bearing(xz, T, yaw, t_s, None if route is None else route[0])
-        if escape is None:
+        cmd = None
+        if escape is None and arcs and self._plan is not None and self._plan.found:
+            if self._arc_field[0] is not self._plan:
+                self._arc_field = (self._plan, _arc_field(self._plan))
+            cmd = _arc_decide(xz, tag, cfg, self._plan, T, field_m=self._arc_field[1], t_ns=t_ns,
+                              previous_w=None if self._prev_cmd is None else self._prev_cmd.angular_rps,
+                              route_note=None if route is None else route[1])
+        if cmd is None and escape is None:
             cmd = _decide_xz(xz, tag, cfg, goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig,
                              previous_heading_rad=prev, t_ns=t_ns, route=route)
-        else:
+        elif cmd is None:
             cmd = _decide_xz(xz, tag, cfg.replace(goal_xz_m=None), goal_bearing_rad=escape[0],
                              T_world_rig=T_world_rig, previous_heading_rad=prev, t_ns=t_ns)
             cmd = replace(cmd, reason=replace(cmd.reason, text=escape[1] + cmd.reason.text))

@@ -1407,7 +1407,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
                      engine: str = "bacteria", rig: str | None = None, max_steps: int = 600,
                      size=None, workers: int = 1, compare_stereobm: bool = False, static=(3, 8),
                      agents: int | None = None, side_probes: int | None = None, video_rooms: int = 1,
-                     json_out: str | None = None,
+                     controller: str = "headings", json_out: str | None = None,
                      quiet: bool = False) -> int:
     """``quorumstereo simulate``: drive random rooms and print (and write) the results.
 
@@ -1438,6 +1438,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         Population of the colony.
     side_probes : int, optional
         The colony's side-face searches a frame (``LocatorConfig.side_probes``; default 0).
+    controller : {'headings', 'arcs'}
+        The policy's controller (``PolicyConfig.controller``).
     json_out : str, optional
         Per-room results and the summaries, as JSON (``-``: stdout).
     quiet : bool
@@ -1463,6 +1465,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
     if video is not None and Path(video).suffix.lower() not in (".mp4", ".avi", ".gif"):
         raise ValueError(f"{video}: the animation must be .mp4, .avi or .gif")
     lcfg = LocatorConfig(**{k: v for k, v in (("agents", agents), ("side_probes", side_probes)) if v is not None})
+    pcfg = PolicyConfig(controller=controller)
     engines = [engine] + (["stereobm"] if compare_stereobm and engine != "stereobm" else [])
     prog = None if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
@@ -1474,7 +1477,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         return _clean({
             "format": "quorumstereo-simulate", "version": 1, "rooms": rooms, "seed": seed, "moving": moving,
             "static": list(static), "max_steps": max_steps, "dt_s": DT_S, "rig": the_rig.to_dict(),
-            "locator": lcfg.to_dict(), "policy": PolicyConfig().to_dict(), "partial": partial,
+            "locator": lcfg.to_dict(), "policy": pcfg.to_dict(), "partial": partial,
             "rooms_done": len(done), "summary": {e: summarize(res[e]) for e in engines}, "results": res,
             "wall_time_s": time.perf_counter() - t0,
             "note": "loop_fps includes rendering (about 0.1 s per 800x600 pair on one core), so it cannot be "
@@ -1486,7 +1489,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
 
     on_room = (lambda res: write(document(res, True))) if json_out and json_out != "-" else None
     results = simulate_rooms(rooms=rooms, seed=seed, moving=moving, n_static=tuple(static), engines=engines,
-                             rig=the_rig, locator_config=lcfg, max_steps=max_steps, workers=workers, video=video,
+                             rig=the_rig, locator_config=lcfg, policy_config=pcfg, max_steps=max_steps,
+                             workers=workers, video=video,
                              video_rooms=video_rooms, progress=prog, on_room=on_room)
     doc = document(results, False)
     summaries = doc["summary"]
