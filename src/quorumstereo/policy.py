@@ -653,6 +653,25 @@ def _arc_safe_speed(xz: np.ndarray, v: float, w: float, cfg: PolicyConfig) -> tu
     return 0.0, first_bad
 
 
+def _action(v: float, w: float, turn_rad: float, cfg: PolicyConfig) -> str:
+    """The discrete action of a command ``(v, w)`` that turns by ``turn_rad`` (the heading it steers
+    to, or the turn over its arc): :data:`ACTIONS`."""
+    if v < 0:
+        return "back_off"
+    if v > 0 and abs(turn_rad) < math.radians(cfg.forward_action_deg):
+        return "forward"
+    if abs(w) > 1e-9:
+        return "turn_left" if w > 0 else "turn_right"
+    return "stop"
+
+
+def _goal_reached(goal_dist: float, theta_goal: float, safety: SafetyStatus, t_ns) -> Command:
+    """The command at the goal: stop, and say so."""
+    r = Reason("goal_reached", f"goal reached ({goal_dist:.2f} m away)", heading_rad=0.0,
+               goal_bearing_rad=theta_goal, distance_m=goal_dist)
+    return Command(0.0, 0.0, "stop", r, safety, 0.0, t_ns)
+
+
 #: Forward speeds (shares of ``max_linear_mps``) and turn rates (shares of ``max_angular_rps``)
 #: the arc controller samples: every pair is one arc.
 _ARC_V = (0.0, 0.25, 0.5, 0.75, 1.0)
@@ -746,9 +765,7 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     safety = _safety_from_xz(xz, tag, cfg)
     theta_goal, goal_dist = goal_bearing(cfg.goal_xz_m, T)
     if goal_dist <= cfg.goal_tolerance_m:
-        r = Reason("goal_reached", f"goal reached ({goal_dist:.2f} m away)", heading_rad=0.0,
-                   goal_bearing_rad=theta_goal, distance_m=goal_dist)
-        return Command(0.0, 0.0, "stop", r, safety, 0.0, t_ns)
+        return _goal_reached(goal_dist, theta_goal, safety, t_ns)
     pos = T[[0, 2], 3]
     ex, ez = T[[0, 2], 0], T[[0, 2], 2]  # the rig's x and z axes in the world's (x, z)
     goal = np.asarray(cfg.goal_xz_m, dtype=np.float64)
@@ -826,14 +843,7 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     cost, v, w, clr, j_lim, f_end = best
     f_here = _field_at(field_m, plan, pos)
     b_carrot, _ = goal_bearing(carrot, T)
-    if v < 0:
-        action = "back_off"
-    elif v > 0 and abs(w) * horizon < math.radians(cfg.forward_action_deg):
-        action = "forward"
-    elif abs(w) > 1e-9:
-        action = "turn_left" if w > 0 else "turn_right"
-    else:
-        action = "stop"
+    action = _action(v, w, w * horizon, cfg)
     t = int(tag[j_lim]) if j_lim >= 0 and math.isfinite(clr) else None
     near_txt = "" if t is None else f"; {_what(t)} {max(clr + keep, 0.0):.2f} m away"
     to_go = f"{f_here:.2f}" if math.isfinite(f_here) else "-"
@@ -922,9 +932,7 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         t_ns = int(t_ns)
 
     if goal_dist is not None and goal_dist <= cfg.goal_tolerance_m:
-        r = Reason("goal_reached", f"goal reached ({goal_dist:.2f} m away)", heading_rad=0.0,
-                   goal_bearing_rad=theta_goal, distance_m=goal_dist)
-        return Command(0.0, 0.0, "stop", r, safety, 0.0, t_ns)
+        return _goal_reached(goal_dist, theta_goal, safety, t_ns)
 
     c = cfg.corridor_half_width_m
     step = math.radians(cfg.heading_step_deg)
@@ -1042,15 +1050,7 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
             b += 1
         gap = (float(headings[a]), float(headings[b]))
 
-    # discrete action
-    if v < 0:
-        action = "back_off"
-    elif v > 0 and abs(theta) < math.radians(cfg.forward_action_deg):
-        action = "forward"
-    elif abs(w) > 1e-9:
-        action = "turn_left" if w > 0 else "turn_right"
-    else:
-        action = "stop"
+    action = _action(v, w, theta, cfg)  # the discrete action
 
     # explanation
     side_word = "left" if theta > 0 else "right"
