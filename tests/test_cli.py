@@ -101,6 +101,12 @@ def test_simulate_bad_controller_exits_2_with_one_line(capsys):
     assert code == 2 and len(lines) == 1 and "controller must be one of headings, arcs" in lines[0]
 
 
+
+def test_simulate_look_first_without_the_arcs_exits_2_with_one_line(capsys):
+    code, out, err = run(["simulate", "--rooms", 1, "--look-first"], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "look_first needs the arc controller" in lines[0]
+
 def test_all_black_pair_is_an_empty_result(bad_inputs, capsys, tmp_path):
     js = tmp_path / "r.json"
     code, out, err = run(["locate", bad_inputs["black0"], bad_inputs["black1"], "--calib", ARTL / "calib.txt",

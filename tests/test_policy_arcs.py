@@ -99,3 +99,97 @@ def test_standing_in_the_routes_clearance_it_still_moves_away_and_on():
     field = _arc_field(pol.plan)
     assert np.isfinite(field).sum() > np.isfinite(pol.plan._field).sum()
     assert np.all(field[np.isfinite(pol.plan._field)] <= pol.plan._field[np.isfinite(pol.plan._field)] * pol.plan._cell + 1e-4)
+
+
+# ---------------------------------------------------------------- looking first (look_first)
+def test_seen_ground_is_the_view_of_both_cameras_up_to_what_hides_it():
+    from quorumstereo.policy import SeenGround
+
+    cfg = PolicyConfig(view_half_angle_deg=30.0, view_baseline_m=0.28, view_range_m=(0.3, 2.0), start_free_m=0.3)
+    g = SeenGround(cfg)
+    wall = np.c_[np.linspace(-0.1, 0.1, 9), np.full(9, 1.0)]  # a short wall 1 m ahead, straight on
+    g.observe(np.eye(4), wall)
+    q = np.array([
+        [0.0, 0.8],    # in front of the wall: seen
+        [0.0, 1.5],    # behind it: hidden
+        [0.6, 1.5],    # in view beside it
+        [0.0, 2.3],    # too far
+        [0.5, 1.0],    # outside the left camera's view (x + b/2 > z tan 30)
+        [0.4, 1.0],    # inside both
+        [0.25, 0.0],   # beside the robot, outside the view, but in the start disc
+        [0.0, -0.6],   # behind the robot
+    ])
+    assert g.seen_at(q).tolist() == [True, False, True, False, False, True, True, False]
+    assert g.seen_at(np.array([[100.0, 100.0]])).tolist() == [False]  # off the grid
+
+
+def test_seen_ground_keeps_what_it_saw_when_the_grid_follows_the_robot():
+    from quorumstereo.policy import SeenGround
+
+    g = SeenGround(PolicyConfig(), size_m=6.0)  # the robot is kept within its middle half
+    g.observe(np.eye(4), np.zeros((0, 2)))
+    assert g.seen_at(np.array([[0.0, 1.0]])).all()
+    for z in np.arange(0.2, 3.01, 0.2):  # drives 3 m on: the grid moves with it
+        g.observe(robot_pose_matrix(0.0, float(z), 0.0), np.zeros((0, 2)))
+    assert g.seen_at(np.array([[0.0, 1.6], [0.0, 4.4]])).all()
+    assert not g.seen_at(np.array([[0.0, -3.0], [1.4, 3.0]])).any()  # off the grid now; never in view
+
+
+def _probes_seen(pol, cmd, T):
+    """Whether the footprint along the arc of ``cmd`` (as _arc_decide probes it) stays on seen ground."""
+    from quorumstereo.policy import _LOOK_PROBES
+
+    cfg = pol.config
+    ts = np.linspace(cfg.arc_horizon_s / 10, cfg.arc_horizon_s, 10)
+    C = _arc_points(cmd.linear_mps, cmd.angular_rps, ts)
+    a = (cmd.angular_rps * ts)[:, None] + _LOOK_PROBES[None, :]
+    r = 0.5 * cfg.robot_width_m
+    qx, qz = (C[:, 0:1] - r * np.sin(a)).ravel(), (C[:, 1:2] + r * np.cos(a)).ravel()
+    world = T[[0, 2], 3][None, :] + qx[:, None] * T[[0, 2], 0][None, :] + qz[:, None] * T[[0, 2], 2][None, :]
+    return bool(pol.seen.seen_at(world).all())
+
+
+def test_look_first_keeps_the_robot_on_ground_it_has_seen():
+    # it has driven 0.5 m straight on (north); the goal now lies 3 m to its right (east): ground
+    # beside it that was never in view
+    def drive(**kw):
+        pol = _arcs(goal_xz_m=(3.0, 0.5), **kw)
+        for k, z in enumerate(np.arange(0.0, 0.51, 0.1)):
+            T = robot_pose_matrix(0.0, float(z), 0.0)
+            cmd = pol.command(map_xz=np.zeros((0, 2)), T_world_rig=T, t_ns=k * 100_000_000)
+        return pol, cmd, T
+
+    pol, cmd, T = drive(look_first=True)
+    assert _probes_seen(pol, cmd, T)
+    assert cmd.angular_rps < 0  # towards the goal, on the right
+    blind, bcmd, _ = drive(look_first=False)
+    assert blind.seen is None and bcmd.linear_mps > 0 and bcmd.angular_rps < 0
+    # turned to face the goal on the spot: whatever it does, it moves only over seen ground
+    T = robot_pose_matrix(0.0, 0.5, -math.pi / 2)
+    for k in range(3):
+        cmd = pol.command(map_xz=np.zeros((0, 2)), T_world_rig=T, t_ns=(20 + k) * 100_000_000)
+        assert cmd.linear_mps == 0.0 or _probes_seen(pol, cmd, T)
+    # looked at from 0.7 m further back along the way, it goes straight on
+    pol.command(map_xz=np.zeros((0, 2)), T_world_rig=robot_pose_matrix(-0.7, 0.5, -math.pi / 2), t_ns=3_000_000_000)
+    cmd = pol.command(map_xz=np.zeros((0, 2)), T_world_rig=T, t_ns=3_100_000_000)
+    assert cmd.linear_mps > 0 and _probes_seen(pol, cmd, T)
+
+
+def test_look_first_turns_in_place_to_look_and_says_so():
+    # (and never waits: waiting shows nothing new)
+    # nothing seen beyond a small start disc, and the view starts 0.15 m out: the goal to the right
+    pol = _arcs(goal_xz_m=(3.0, 0.0), look_first=True, start_free_m=0.3, view_range_m=(0.15, 2.0))
+    cmd = pol.command(map_xz=np.zeros((0, 2)), T_world_rig=np.eye(4), t_ns=0)
+    assert cmd.linear_mps == 0.0 and cmd.angular_rps < 0 and cmd.action == "turn_right"
+    assert "would leave the ground seen: looking first" in cmd.reason.text
+
+
+@pytest.mark.parametrize("kw, match", [
+    ({"view_range_m": (2.0, 1.0)}, "near < far"),
+    ({"view_range_m": 2.0}, r"\(near, far\)"),
+    ({"view_half_angle_deg": 95.0}, r"in \(0, 90\)"),
+    ({"look_first": "yes"}, "True or False"),
+])
+def test_look_first_options_are_checked(kw, match):
+    with pytest.raises(ValueError, match=match):
+        PolicyConfig(**kw)

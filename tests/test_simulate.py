@@ -220,14 +220,17 @@ def test_closed_loop_with_perfect_perception():
     assert res.reasons.get("avoid", 0) > 0
 
 
-def test_closed_loop_with_the_arc_controller():
+@pytest.mark.parametrize("look_first", [False, True])
+def test_closed_loop_with_the_arc_controller(look_first):
     # the same two rooms as the bacteria's closed loop, perfect perception, the sampled arcs
+    # (and with look_first: only over ground the cameras have seen)
     rig = StereoRig.seed().scaled(320, 240)
     rooms = [_hand_made_room(0, [synth.Box(0.0, 1.9, (0.6, 0.7, 0.4))]),
              _hand_made_room(1, [synth.Cylinder(-0.7, 1.6, 0.25, 0.8), synth.Box(0.75, 2.4, (0.5, 0.8, 0.5), 30.0)],
                              goal=(0.3, 3.8))]
     for room in rooms:
-        res = simulate_room(room, rig=rig, engine="truth", max_steps=300, policy_config=PolicyConfig(controller="arcs"))
+        res = simulate_room(room, rig=rig, engine="truth", max_steps=300,
+                            policy_config=PolicyConfig(controller="arcs", look_first=look_first))
         assert res.reached and res.collisions == 0 and res.min_clearance_m > 0, res
         assert res.path_length_m >= math.hypot(*room.goal_xz) - 0.35
         if room.index == 0:  # the box stands on the straight way: it went round it
@@ -245,6 +248,8 @@ def test_command_simulate_errors():
         command_simulate(rooms=1, video="out.mkv")
     with pytest.raises(ValueError, match="controller must be one of headings, arcs"):
         command_simulate(rooms=1, controller="dwa")
+    with pytest.raises(ValueError, match="look_first needs the arc controller"):
+        command_simulate(rooms=1, look_first=True)
 
 
 def test_reached_is_judged_on_the_true_pose():

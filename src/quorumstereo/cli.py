@@ -333,6 +333,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="slanted searches a frame for obliquely seen sides of obstacles (default 0: none)")
     p.add_argument("--controller", default="headings", metavar="headings|arcs",
                    help="the policy's controller: corridor headings (default) or sampled arcs scored by the route")
+    p.add_argument("--look-first", action="store_true", dest="look_first",
+                   help="arcs only: drive only over ground the cameras have looked at (turn to look first)")
     p.add_argument("--json", dest="json_out", metavar="PATH")
     p.add_argument("--quiet", action="store_true")
 
@@ -440,7 +442,7 @@ def _dispatch(args) -> int:
                                 workers=args.workers, compare_stereobm=args.compare_stereobm,
                                 static=tuple(args.static), agents=args.agents, side_probes=args.side_probes,
                                 video_rooms=args.video_rooms, controller=args.controller,
-                                json_out=args.json_out, quiet=args.quiet)
+                                look_first=args.look_first, json_out=args.json_out, quiet=args.quiet)
     if cmd == "calibrate":
         from .calibration import command_calibrate
 

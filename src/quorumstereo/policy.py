@@ -62,7 +62,7 @@ import numpy as np
 from .obstacles import Obstacle
 
 __all__ = ["PolicyConfig", "Command", "Reason", "SafetyStatus", "MotionPolicy", "decide", "safety_status",
-           "obstacle_points_xz", "goal_bearing", "ACTIONS", "REASONS"]
+           "obstacle_points_xz", "goal_bearing", "SeenGround", "ACTIONS", "REASONS"]
 
 #: Discrete actions, for robots that only know a few moves.
 ACTIONS = ("forward", "turn_left", "turn_right", "stop", "back_off")
@@ -223,6 +223,27 @@ class PolicyConfig:
         ``"arcs"``: the route is planned from the start, and a fan of arcs (speed, turn rate)
         is scored by the route's cost to go at their ends (:func:`_arc_decide`, which keeps the
         stop rule); the escape rule stays, and without a route it falls back to the headings.
+
+    Looking first (the arc controller)
+    ----------------------------------
+    look_first : bool
+        An arc that moves must keep the robot's footprint on ground the cameras have looked at
+        (:class:`SeenGround`: in the view of both cameras, within ``view_range_m``, not hidden
+        behind a located point; or near the robot, or near where it started). Turning in place
+        is always allowed, and held back by unseen ground the robot turns rather than waits, so
+        it looks before it drives. The rig sees 30 degrees either side and both cameras together
+        even less near it: without this, an arc that curves round a corner drives into ground
+        that was never in view (rendered room 101 #16, dev: a box beside the path was never in
+        both views within 3 m, and the robot grazed it).
+    view_half_angle_deg, view_baseline_m : float
+        The cameras' half field of view less a border the matching windows cannot use (the
+        paper's rig: 30 - 2 degrees), and their baseline. :func:`quorumstereo.simulate.simulate_room`
+        sets both from its rig.
+    view_range_m : (float, float)
+        Near and far limit (metres) of the ground the cameras are trusted to have seen: the
+        locator's nearest depth, and a distance at which obstacles are found in a frame or two.
+    start_free_m : float
+        The robot starts on free ground: this far round its first pose counts as seen.
     """
 
     robot_width_m: float = 0.40
@@ -262,17 +283,22 @@ class PolicyConfig:
     plan_comfort_m: float = 0.45
     plan_lookahead_m: float = 1.2
     controller: str = "headings"
+    look_first: bool = False
+    view_half_angle_deg: float = 28.0
+    view_baseline_m: float = 0.28
+    view_range_m: tuple[float, float] = (0.3, 2.0)
+    start_free_m: float = 0.45
 
     def __post_init__(self) -> None:
         if self.controller not in CONTROLLERS:
             raise ValueError(f"controller must be one of {', '.join(CONTROLLERS)}; got {self.controller!r}")
         for f in fields(self):
-            if f.name in ("goal_xz_m", "controller"):
+            if f.name in ("goal_xz_m", "controller", "look_first", "view_range_m"):
                 continue
             positive = f.name not in ("goal_bearing_rad", "floor_tolerance_m", "safety_margin_m", "shortfall_weight",
                                       "hysteresis_deg", "back_off_distance_m", "side_zone_m", "narrow_margin_m",
                                       "arc_horizon_s", "arc_margin_m", "stuck_time_s", "overhead_margin_m",
-                                      "plan_every_s", "plan_when_stuck_s")
+                                      "plan_every_s", "plan_when_stuck_s", "view_baseline_m", "start_free_m")
             lo = None if f.name == "goal_bearing_rad" else 0.0
             object.__setattr__(self, f.name, _num(f.name, getattr(self, f.name), lo=lo, positive=positive))
         if self.goal_xz_m is not None:
@@ -293,6 +319,18 @@ class PolicyConfig:
         if self.plan_comfort_m < self.plan_clearance_m:
             raise ValueError(f"plan_comfort_m ({self.plan_comfort_m}) must not be smaller than plan_clearance_m "
                              f"({self.plan_clearance_m})")
+        if not isinstance(self.look_first, (bool, np.bool_)):
+            raise ValueError(f"look_first must be True or False; got {self.look_first!r}")
+        object.__setattr__(self, "look_first", bool(self.look_first))
+        vr = self.view_range_m
+        if isinstance(vr, (str, bytes)) or not hasattr(vr, "__len__") or len(vr) != 2:
+            raise ValueError(f"view_range_m must be (near, far) in metres; got {vr!r}")
+        near, far = (_num("view_range_m", v, lo=0.0) for v in vr)
+        if not near < far:
+            raise ValueError(f"view_range_m must be (near, far) with near < far; got {self.view_range_m!r}")
+        object.__setattr__(self, "view_range_m", (near, far))
+        if self.view_half_angle_deg >= 90:
+            raise ValueError(f"view_half_angle_deg must be in (0, 90); got {self.view_half_angle_deg}")
         if self.narrow_margin_m > self.safety_margin_m:
             raise ValueError(f"narrow_margin_m ({self.narrow_margin_m}) must not exceed safety_margin_m "
                              f"({self.safety_margin_m})")
@@ -734,9 +772,148 @@ def _segment_clear(xz: np.ndarray, bearing: float, length: float, keep: float) -
     return bool(np.hypot(xz[:, 0] - t * d[0], xz[:, 1] - t * d[1]).min() >= keep)
 
 
+#: Angles (radians, left of the heading) of the points of the robot's footprint circle that
+#: :func:`_arc_decide` checks against :class:`SeenGround` at every sample of an arc.
+_LOOK_PROBES = np.radians((-90.0, -45.0, 0.0, 45.0, 90.0))
+#: Bearing bins (radians) of the occlusion test of :meth:`SeenGround.observe`, and how far
+#: behind a located point (metres) the ground it hides begins.
+_SEEN_BIN_RAD = math.radians(2.0)
+_SEEN_BEHIND_M = 0.1
+
+
+class SeenGround:
+    """The ground (world ``x``, ``z``) the robot's cameras have looked at, on a grid.
+
+    A cell is *seen* once its centre was in the view of both cameras (within
+    ``view_half_angle_deg`` of each optical axis, the two axes ``view_baseline_m`` apart), at a
+    depth within ``view_range_m``, and not more than a few centimetres behind a point located
+    in the same frame at about its bearing; or under the robot's footprint or nearer it than
+    the nearest depth of ``view_range_m``; or within ``start_free_m`` of the first pose.
+
+    Both cameras, as only there can the locator find anything (rendered room 101 #16, dev: a
+    box seen by the right camera alone was never located). The two views of the paper's rig
+    (0.28 m apart, 60 degrees) overlap by less than the robot's width up to 0.64 m ahead, so
+    the ground just before a robot that has turned in place is seen only if it was seen from
+    further away before, or as the turn swept the middle of the views over it. Seen is not
+    free: obstacles seen there are known by their points; ground not seen is ground the
+    locator has had no chance to find anything on. :class:`MotionPolicy` keeps one when
+    ``PolicyConfig.look_first`` is set.
+
+    Parameters
+    ----------
+    config : PolicyConfig
+    resolution_m, size_m : float, keyword-only
+        Cell size, and the side of the square grid (it follows the robot).
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> from quorumstereo.worldmap import pose_matrix
+    >>> g = SeenGround(PolicyConfig(robot_width_m=0.4))
+    >>> g.observe(pose_matrix(0.0, 0.0, 0.0), np.zeros((0, 2)))
+    >>> g.seen_at(np.array([[0.0, 1.0], [0.0, 2.5], [1.5, 1.0]])).tolist()  # ahead; too far; aside
+    [True, False, False]
+    """
+
+    def __init__(self, config: PolicyConfig, *, resolution_m: float = 0.05, size_m: float = 16.0):
+        self.config = config
+        self.resolution_m = float(resolution_m)
+        self._n = int(round(size_m / resolution_m))
+        self._seen = np.zeros((self._n, self._n), bool)  # [iz, ix]
+        self._origin = None  # world (x, z) of the corner of cell (0, 0)
+
+    def _follow(self, pos: np.ndarray) -> None:
+        """Put the robot in the middle of the grid when it nears an edge (what leaves is forgotten)."""
+        half = 0.5 * self._n * self.resolution_m
+        if self._origin is None:
+            self._origin = pos - half
+            return
+        rel = (pos - self._origin) / self.resolution_m
+        edge = (self._n * 0.25)
+        if rel.min() >= edge and rel.max() <= self._n - edge:
+            return
+        shift = np.round((pos - half - self._origin) / self.resolution_m).astype(int)  # cells (x, z)
+        old = self._seen
+        new = np.zeros_like(old)
+        sx, sz = int(shift[0]), int(shift[1])
+        n = self._n
+        xs, xd = max(sx, 0), max(-sx, 0)
+        zs, zd = max(sz, 0), max(-sz, 0)
+        wx, wz = n - abs(sx), n - abs(sz)
+        if wx > 0 and wz > 0:
+            new[zd:zd + wz, xd:xd + wx] = old[zs:zs + wz, xs:xs + wx]
+        self._seen = new
+        self._origin = self._origin + shift * self.resolution_m
+
+    def _cells(self, centre: np.ndarray, radius: float):
+        """Index ranges and world centres of the cells of the square about ``centre``."""
+        r = self.resolution_m
+        lo = np.floor((centre - radius - self._origin) / r).astype(int)
+        hi = np.ceil((centre + radius - self._origin) / r).astype(int)
+        lo, hi = np.clip(lo, 0, self._n), np.clip(hi, 0, self._n)
+        cx = self._origin[0] + (np.arange(lo[0], hi[0]) + 0.5) * r
+        cz = self._origin[1] + (np.arange(lo[1], hi[1]) + 0.5) * r
+        return lo, hi, cx[None, :], cz[:, None]
+
+    def _disc(self, centre: np.ndarray, radius: float) -> None:
+        lo, hi, cx, cz = self._cells(centre, radius)
+        inside = (cx - centre[0]) ** 2 + (cz - centre[1]) ** 2 <= radius * radius
+        self._seen[lo[1]:hi[1], lo[0]:hi[0]] |= inside
+
+    def observe(self, T_world_rig: np.ndarray, points_xz: np.ndarray) -> None:
+        """Add what a frame shows from pose ``T_world_rig``; ``points_xz`` ``(N, 2)``: the points
+        located in it, ``(x, z)`` rig frame (they hide the ground behind them)."""
+        cfg = self.config
+        T = np.asarray(T_world_rig, dtype=np.float64)
+        pos = T[[0, 2], 3]
+        first = self._origin is None
+        self._follow(pos)
+        if first:
+            self._disc(pos, cfg.start_free_m)
+        near, far = cfg.view_range_m
+        # under the footprint, and the ring about it nearer than the cameras' nearest depth (an
+        # obstacle there, so near, was in view before or is touching already)
+        self._disc(pos, max(0.5 * cfg.robot_width_m + self.resolution_m, near))
+        lo, hi, cx, cz = self._cells(pos, far + 0.5 * cfg.view_baseline_m)
+        dx, dz = cx - pos[0], cz - pos[1]
+        ex, ez = T[[0, 2], 0], T[[0, 2], 2]
+        x = dx * ex[0] + dz * ex[1]  # rig frame
+        z = dx * ez[0] + dz * ez[1]
+        tan_a = math.tan(math.radians(cfg.view_half_angle_deg))
+        vis = (z >= near) & (z <= far) & (np.abs(x) + 0.5 * cfg.view_baseline_m <= z * tan_a)
+        p = np.asarray(points_xz, dtype=np.float64).reshape(-1, 2)
+        p = p[np.isfinite(p).all(axis=1) & (p[:, 1] > 0)]
+        if p.shape[0]:
+            nb = int(math.ceil(math.pi / _SEEN_BIN_RAD)) + 3
+            occ = np.full(nb, np.inf)
+            b = np.floor((np.arctan2(p[:, 0], p[:, 1]) + 0.5 * math.pi) / _SEEN_BIN_RAD).astype(int) + 1
+            rho = np.hypot(p[:, 0], p[:, 1])
+            for k in (-1, 0, 1):  # a point hides its bin and the two beside it
+                np.minimum.at(occ, np.clip(b + k, 0, nb - 1), rho)
+            bc = np.floor((np.arctan2(x, z) + 0.5 * math.pi) / _SEEN_BIN_RAD).astype(int) + 1
+            vis &= np.hypot(x, z) <= occ[np.clip(bc, 0, nb - 1)] + _SEEN_BEHIND_M
+        self._seen[lo[1]:hi[1], lo[0]:hi[0]] |= vis
+
+    def seen_at(self, world_xz: np.ndarray) -> np.ndarray:
+        """``(N,)`` bool: whether each world ``(x, z)`` has been seen (off the grid: not)."""
+        q = np.asarray(world_xz, dtype=np.float64).reshape(-1, 2)
+        if self._origin is None:
+            return np.zeros(q.shape[0], bool)
+        ij = np.floor((q - self._origin) / self.resolution_m).astype(np.int64)
+        ok = (ij >= 0).all(axis=1) & (ij < self._n).all(axis=1)
+        out = np.zeros(q.shape[0], bool)
+        out[ok] = self._seen[ij[ok, 1], ij[ok, 0]]
+        return out
+
+    @property
+    def seen_share(self) -> float:
+        """Share of the grid's cells seen (for a status line)."""
+        return float(self._seen.mean())
+
+
 def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.ndarray, *,
                 field_m: np.ndarray | None = None, previous_w: float | None = None, t_ns: int | None = None,
-                route_note: str | None = None) -> Command | None:
+                route_note: str | None = None, seen: SeenGround | None = None) -> Command | None:
     """The arc controller: the best of a fan of arcs ``(v, w)``, scored by the route's cost to go.
 
     Each pair of :data:`_ARC_V` x :data:`_ARC_W` is driven (in thought) for ``arc_horizon_s``.
@@ -752,7 +929,8 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     :data:`_ARC_HEADING_NEAR_M` further on than the path point nearest their end (the goal itself
     when it is within ``plan_lookahead_m`` and the way there is clear), less
     :data:`_ARC_SPEED_S` per m/s, plus :data:`_ARC_FLIP_M` for turning the other way than the
-    last command: the cheapest is driven.
+    last command: the cheapest is driven. With ``seen`` (``PolicyConfig.look_first``), an arc
+    that moves is also out when the robot's footprint along it leaves the ground seen.
     Turning in place costs the cost to go where the robot stands, so it wins when no arc that
     moves leads nearer the goal, and it turns the robot towards the way the route goes: a
     differential drive lines up with a gap before it enters it. Returns ``None`` when the plan
@@ -790,7 +968,9 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     # arc's mean heading lets it move forward (into it); beside that, the arc's clearance decides
     c_stop = 0.5 * cfg.robot_width_m
     free_stop, _ = _free_distances(xz, 0.5 * horizon * wmax * np.asarray(_ARC_W), c_stop, cfg.stop_distance_m)
-    best = None
+    best = turn = None  # the cheapest arc; the cheapest turning in place
+    unseen = 0  # arcs that were out only for leaving the ground seen
+    r_foot = 0.5 * cfg.robot_width_m
     for vs in _ARC_V:
         for k_w, ws in enumerate(_ARC_W):
             v, w = vs * vmax, ws * wmax
@@ -809,6 +989,13 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
                     clr, j_lim = math.inf, -1
                 if v > vmax * (0.4 + 0.6 * min(1.0, max(0.0, clr / zone))) + 1e-9:
                     continue
+                if seen is not None:
+                    a = (w * ts)[:, None] + _LOOK_PROBES[None, :]
+                    qx = (C[:, 0:1] - r_foot * np.sin(a)).ravel()
+                    qz = (C[:, 1:2] + r_foot * np.cos(a)).ravel()
+                    if not seen.seen_at(pos[None, :] + qx[:, None] * ex[None, :] + qz[:, None] * ez[None, :]).all():
+                        unseen += 1
+                        continue
                 end = C[-1]
             else:
                 end = np.zeros(2)
@@ -840,6 +1027,10 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
                 cost += _ARC_FLIP_M
             if best is None or cost < best[0] - 1e-12:
                 best = (cost, v, w, clr, j_lim, f_end)
+            if v == 0 and w != 0 and (turn is None or cost < turn[0] - 1e-12):
+                turn = (cost, v, w, clr, j_lim, f_end)
+    if unseen and best[1] == 0 and best[2] == 0:
+        best = turn  # held back by ground not seen: waiting shows nothing new, turning does
     cost, v, w, clr, j_lim, f_end = best
     f_here = _field_at(field_m, plan, pos)
     b_carrot, _ = goal_bearing(carrot, T)
@@ -851,7 +1042,10 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     if v <= 0:
         kind = "stop"
         turn = f"turning {'left' if w > 0 else 'right'} in place" if abs(w) > 1e-12 else "waiting"
-        text = f"{turn} (route {_deg(b_carrot)}): no arc that moves leads nearer the goal" + near_txt
+        why = "no arc that moves leads nearer the goal"
+        if unseen:
+            why += f" ({unseen} would leave the ground seen: looking first)"
+        text = f"{turn} (route {_deg(b_carrot)}): {why}" + near_txt
     elif v < vmax - 1e-9:
         kind = "slow"
         text = f"slowing to {100 * v / vmax:.0f}%: {arc}" + near_txt
@@ -1140,6 +1334,12 @@ class MotionPolicy:
         self._route_on = False  # following a route (after no progress by the straight bearing)
         self._progress = None  # (least straight distance to the goal so far, time it was reached)
         self._arc_field = (None, None)  # (the plan, its cost to go for the arcs: _arc_field)
+        self._seen = None  # SeenGround, with look_first
+
+    @property
+    def seen(self) -> "SeenGround | None":
+        """The ground seen so far (:class:`SeenGround`, with ``look_first`` and the arcs), or ``None``."""
+        return self._seen
 
     @property
     def plan(self):
@@ -1266,12 +1466,16 @@ class MotionPolicy:
             if t_s is not None and cfg.stuck_time_s > 0:
                 escape = self._escape_bearing(xz, T, yaw, t_s, None if route is None else route[0])
         cmd = None
+        if arcs and cfg.look_first:
+            if self._seen is None:
+                self._seen = SeenGround(cfg)
+            self._seen.observe(T, xz[tag != TAG_MAP])
         if escape is None and arcs and self._plan is not None and self._plan.found:
             if self._arc_field[0] is not self._plan:
                 self._arc_field = (self._plan, _arc_field(self._plan))
             cmd = _arc_decide(xz, tag, cfg, self._plan, T, field_m=self._arc_field[1], t_ns=t_ns,
                               previous_w=None if self._prev_cmd is None else self._prev_cmd.angular_rps,
-                              route_note=None if route is None else route[1])
+                              route_note=None if route is None else route[1], seen=self._seen)
         if cmd is None and escape is None:
             cmd = _decide_xz(xz, tag, cfg, goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig,
                              previous_heading_rad=prev, t_ns=t_ns, route=route)

@@ -938,7 +938,10 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     if rig.mount_height_m is None or abs(floor_y + rig.mount_height_m) > 1e-9:
         raise ValueError("the rig's mount height must put the camera at the room's floor height + mount height")
     lcfg = locator_config or LocatorConfig()
-    pcfg = (policy_config or PolicyConfig()).replace(goal_xz_m=room.goal_xz, mount_height_m=rig.mount_height_m)
+    # the goal, and what the rig is: its height, and (for look_first) its view, 2 degrees in from the edges
+    half_view = math.degrees(math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx)) - 2.0
+    pcfg = (policy_config or PolicyConfig()).replace(goal_xz_m=room.goal_xz, mount_height_m=rig.mount_height_m,
+                                                     view_half_angle_deg=half_view, view_baseline_m=rig.baseline_m)
     height = pcfg.robot_height_m
     width = pcfg.robot_width_m
     det = _make_detector(engine, rig, lcfg)
@@ -1034,7 +1037,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                 min_clear, min_to = clear_now, clear_to
             if writer is not None:
                 writer.frame(step, x, z, yaw, bx, bz, byaw, scene, shapes, res, memory, cmd, path, collisions,
-                             clear_now, plan=policy.plan)
+                             clear_now, plan=policy.plan, seen=policy.seen)
             if on_step is not None:
                 on_step(step, cmd, res)
             # move the robot: unicycle, executed speeds with noise; odometry integrates the command
@@ -1159,9 +1162,14 @@ class _Animation:
                 cv2.polylines(img, [pts], True, color, thickness, cv2.LINE_AA)
 
     def frame(self, step, x, z, yaw, bx, bz, byaw, scene, shapes, res: LocateResult, memory: ObstacleMemory,
-              cmd: Command, path, collisions, clear_now, plan=None):
+              cmd: Command, path, collisions, clear_now, plan=None, seen=None):
         img = np.full((self.h, self.w, 3), 255, np.uint8)
         x_lo, x_hi, z_lo, z_hi = self.room.bounds
+        if seen is not None:  # the ground the cameras have looked at (look_first), faintly green
+            v, u = np.mgrid[0:self.h - self.panel, 0:self.w]
+            wx, wz = (u - self.ox) / self.scale, (self.oz - v) / self.scale
+            mask = seen.seen_at(np.c_[wx.ravel(), wz.ravel()]).reshape(u.shape)
+            img[:self.h - self.panel][mask] = (225, 245, 225)
         for gx in range(int(math.ceil(x_lo)), int(math.floor(x_hi)) + 1):
             cv2.line(img, self.px(gx, z_lo), self.px(gx, z_hi), (235, 235, 235), 1)
         for gz in range(int(math.ceil(z_lo)), int(math.floor(z_hi)) + 1):
@@ -1407,7 +1415,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
                      engine: str = "bacteria", rig: str | None = None, max_steps: int = 600,
                      size=None, workers: int = 1, compare_stereobm: bool = False, static=(3, 8),
                      agents: int | None = None, side_probes: int | None = None, video_rooms: int = 1,
-                     controller: str = "headings", json_out: str | None = None,
+                     controller: str = "headings", look_first: bool = False, json_out: str | None = None,
                      quiet: bool = False) -> int:
     """``quorumstereo simulate``: drive random rooms and print (and write) the results.
 
@@ -1440,6 +1448,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         The colony's side-face searches a frame (``LocatorConfig.side_probes``; default 0).
     controller : {'headings', 'arcs'}
         The policy's controller (``PolicyConfig.controller``).
+    look_first : bool
+        ``PolicyConfig.look_first`` (with the arcs): drive only over ground seen.
     json_out : str, optional
         Per-room results and the summaries, as JSON (``-``: stdout).
     quiet : bool
@@ -1465,7 +1475,9 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
     if video is not None and Path(video).suffix.lower() not in (".mp4", ".avi", ".gif"):
         raise ValueError(f"{video}: the animation must be .mp4, .avi or .gif")
     lcfg = LocatorConfig(**{k: v for k, v in (("agents", agents), ("side_probes", side_probes)) if v is not None})
-    pcfg = PolicyConfig(controller=controller)
+    if look_first and controller != "arcs":
+        raise ValueError("look_first needs the arc controller (controller='arcs')")
+    pcfg = PolicyConfig(controller=controller, look_first=look_first)
     engines = [engine] + (["stereobm"] if compare_stereobm and engine != "stereobm" else [])
     prog = None if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
