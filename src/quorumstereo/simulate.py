@@ -891,7 +891,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         ``truth``: the exact depth of the rendered left view (:class:`GroundTruthDetector`).
     locator_config : LocatorConfig, optional
     policy_config : PolicyConfig, optional
-        The goal and the mount height are set from the room and the rig.
+        The goal, the mount height and the view (``view_half_angle_deg``, ``view_baseline_m``)
+        are set from the room and the rig.
     max_steps : int
     dt_s : float
         Control period (1/15 s).
