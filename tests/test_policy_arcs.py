@@ -137,16 +137,25 @@ def test_seen_ground_keeps_what_it_saw_when_the_grid_follows_the_robot():
 
 def _probes_seen(pol, cmd, T):
     """Whether the footprint along the arc of ``cmd`` (as _arc_decide probes it) stays on seen ground."""
-    from quorumstereo.policy import _LOOK_PROBES
+    from quorumstereo.policy import _footprint_probes
 
     cfg = pol.config
     ts = np.linspace(cfg.arc_horizon_s / 10, cfg.arc_horizon_s, 10)
-    C = _arc_points(cmd.linear_mps, cmd.angular_rps, ts)
-    a = (cmd.angular_rps * ts)[:, None] + _LOOK_PROBES[None, :]
-    r = 0.5 * cfg.robot_width_m
-    qx, qz = (C[:, 0:1] - r * np.sin(a)).ravel(), (C[:, 1:2] + r * np.cos(a)).ravel()
-    world = T[[0, 2], 3][None, :] + qx[:, None] * T[[0, 2], 0][None, :] + qz[:, None] * T[[0, 2], 2][None, :]
+    q = _footprint_probes(cmd.linear_mps, cmd.angular_rps, ts, 0.5 * cfg.robot_width_m)
+    world = T[[0, 2], 3][None, :] + q[:, 0:1] * T[[0, 2], 0][None, :] + q[:, 1:2] * T[[0, 2], 2][None, :]
     return bool(pol.seen.seen_at(world).all())
+
+
+def test_footprint_probes_lie_on_the_footprint_circle_along_the_arc():
+    from quorumstereo.policy import _footprint_probes
+
+    ts = np.linspace(0.1, 1.0, 10)
+    for v, w in ((0.5, 0.0), (0.25, 1.5), (0.25, -0.75)):
+        q = _footprint_probes(v, w, ts, 0.2).reshape(10, 5, 2)
+        C = _arc_points(v, w, ts)
+        assert np.allclose(np.hypot(*(q - C[:, None, :]).transpose(2, 0, 1)), 0.2)
+        ahead = q[:, 2] - C  # the middle probe points along the heading w t (left of +z is -x)
+        assert np.allclose(ahead, 0.2 * np.c_[-np.sin(w * ts), np.cos(w * ts)])
 
 
 def test_look_first_keeps_the_robot_on_ground_it_has_seen():

@@ -781,6 +781,14 @@ _SEEN_BIN_RAD = math.radians(2.0)
 _SEEN_BEHIND_M = 0.1
 
 
+def _footprint_probes(v: float, w: float, ts: np.ndarray, radius: float) -> np.ndarray:
+    """Rig-frame ``(x, z)`` ``(len(ts) * 5, 2)`` of the :data:`_LOOK_PROBES` on the footprint circle
+    of ``radius`` about the robot's centre after ``ts`` seconds at ``(v, w)`` (:func:`_arc_points`)."""
+    C = _arc_points(v, w, ts)
+    a = (w * ts)[:, None] + _LOOK_PROBES[None, :]
+    return np.c_[(C[:, 0:1] - radius * np.sin(a)).ravel(), (C[:, 1:2] + radius * np.cos(a)).ravel()]
+
+
 class SeenGround:
     """The ground (world ``x``, ``z``) the robot's cameras have looked at, on a grid.
 
@@ -832,17 +840,10 @@ class SeenGround:
         edge = (self._n * 0.25)
         if rel.min() >= edge and rel.max() <= self._n - edge:
             return
+        from .worldmap import _shift_grid
+
         shift = np.round((pos - half - self._origin) / self.resolution_m).astype(int)  # cells (x, z)
-        old = self._seen
-        new = np.zeros_like(old)
-        sx, sz = int(shift[0]), int(shift[1])
-        n = self._n
-        xs, xd = max(sx, 0), max(-sx, 0)
-        zs, zd = max(sz, 0), max(-sz, 0)
-        wx, wz = n - abs(sx), n - abs(sz)
-        if wx > 0 and wz > 0:
-            new[zd:zd + wz, xd:xd + wx] = old[zs:zs + wz, xs:xs + wx]
-        self._seen = new
+        _shift_grid(self._seen, int(shift[0]), int(shift[1]))
         self._origin = self._origin + shift * self.resolution_m
 
     def _cells(self, centre: np.ndarray, radius: float):
@@ -905,11 +906,6 @@ class SeenGround:
         out[ok] = self._seen[ij[ok, 1], ij[ok, 0]]
         return out
 
-    @property
-    def seen_share(self) -> float:
-        """Share of the grid's cells seen (for a status line)."""
-        return float(self._seen.mean())
-
 
 def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.ndarray, *,
                 field_m: np.ndarray | None = None, previous_w: float | None = None, t_ns: int | None = None,
@@ -966,11 +962,10 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
     zone = max(cfg.side_zone_m, 1e-6)
     # the stop rule of decide: nothing within stop_distance_m in the robot's own width along the
     # arc's mean heading lets it move forward (into it); beside that, the arc's clearance decides
-    c_stop = 0.5 * cfg.robot_width_m
-    free_stop, _ = _free_distances(xz, 0.5 * horizon * wmax * np.asarray(_ARC_W), c_stop, cfg.stop_distance_m)
-    best = turn = None  # the cheapest arc; the cheapest turning in place
-    unseen = 0  # arcs that were out only for leaving the ground seen
     r_foot = 0.5 * cfg.robot_width_m
+    free_stop, _ = _free_distances(xz, 0.5 * horizon * wmax * np.asarray(_ARC_W), r_foot, cfg.stop_distance_m)
+    best = spin = None  # the cheapest arc; the cheapest turning in place
+    unseen = 0  # arcs that were out only for leaving the ground seen
     for vs in _ARC_V:
         for k_w, ws in enumerate(_ARC_W):
             v, w = vs * vmax, ws * wmax
@@ -990,10 +985,8 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
                 if v > vmax * (0.4 + 0.6 * min(1.0, max(0.0, clr / zone))) + 1e-9:
                     continue
                 if seen is not None:
-                    a = (w * ts)[:, None] + _LOOK_PROBES[None, :]
-                    qx = (C[:, 0:1] - r_foot * np.sin(a)).ravel()
-                    qz = (C[:, 1:2] + r_foot * np.cos(a)).ravel()
-                    if not seen.seen_at(pos[None, :] + qx[:, None] * ex[None, :] + qz[:, None] * ez[None, :]).all():
+                    q = _footprint_probes(v, w, ts, r_foot)
+                    if not seen.seen_at(pos[None, :] + q[:, 0:1] * ex[None, :] + q[:, 1:2] * ez[None, :]).all():
                         unseen += 1
                         continue
                 end = C[-1]
@@ -1027,10 +1020,10 @@ def _arc_decide(xz: np.ndarray, tag: np.ndarray, cfg: PolicyConfig, plan, T: np.
                 cost += _ARC_FLIP_M
             if best is None or cost < best[0] - 1e-12:
                 best = (cost, v, w, clr, j_lim, f_end)
-            if v == 0 and w != 0 and (turn is None or cost < turn[0] - 1e-12):
-                turn = (cost, v, w, clr, j_lim, f_end)
+            if v == 0 and w != 0 and (spin is None or cost < spin[0] - 1e-12):
+                spin = (cost, v, w, clr, j_lim, f_end)
     if unseen and best[1] == 0 and best[2] == 0:
-        best = turn  # held back by ground not seen: waiting shows nothing new, turning does
+        best = spin  # held back by ground not seen: waiting shows nothing new, turning does
     cost, v, w, clr, j_lim, f_end = best
     f_here = _field_at(field_m, plan, pos)
     b_carrot, _ = goal_bearing(carrot, T)

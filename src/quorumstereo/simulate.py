@@ -939,10 +939,11 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     if rig.mount_height_m is None or abs(floor_y + rig.mount_height_m) > 1e-9:
         raise ValueError("the rig's mount height must put the camera at the room's floor height + mount height")
     lcfg = locator_config or LocatorConfig()
+    half_fov = math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx)  # the left view's narrower side
     # the goal, and what the rig is: its height, and (for look_first) its view, 2 degrees in from the edges
-    half_view = math.degrees(math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx)) - 2.0
     pcfg = (policy_config or PolicyConfig()).replace(goal_xz_m=room.goal_xz, mount_height_m=rig.mount_height_m,
-                                                     view_half_angle_deg=half_view, view_baseline_m=rig.baseline_m)
+                                                     view_half_angle_deg=math.degrees(half_fov) - 2.0,
+                                                     view_baseline_m=rig.baseline_m)
     height = pcfg.robot_height_m
     width = pcfg.robot_width_m
     det = _make_detector(engine, rig, lcfg)
@@ -950,8 +951,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     memory = ObstacleMemory(duration_s=memory_s)
     # what the memory may forget for not being seen again: seen by both cameras, from 1 m (nearer, the
     # views overlap too little and a surface may be too near to be matched) to 2.5 m
-    view = (math.atan(min(rig.cx0, rig.width - 1 - rig.cx0) / rig.fx) - math.radians(4.0), 1.0, 2.5,
-            0.5 * rig.baseline_m)
+    view = (half_fov - math.radians(4.0), 1.0, 2.5, 0.5 * rig.baseline_m)
     rng = np.random.default_rng(np.random.SeedSequence([room.seed, 7]))
     bias_v, bias_w = 1.0 + rng.normal(0, odometry_noise / 4), 1.0 + rng.normal(0, odometry_noise / 4)
     walls = wall_shapes(room.scene)

@@ -533,6 +533,16 @@ class MapConfig:
         return replace(self, **changes)
 
 
+def _shift_grid(grid: np.ndarray, sx: int, sz: int) -> None:
+    """Move a ``[iz, ix]`` grid's contents in place for an origin moved by ``(sx, sz)`` cells:
+    ``grid[iz, ix]`` becomes what ``grid[iz + sz, ix + sx]`` held, zero where that is off the grid."""
+    n_z, n_x = grid.shape
+    moved = np.zeros_like(grid)
+    src = grid[max(0, sz):n_z + min(0, sz), max(0, sx):n_x + min(0, sx)]
+    moved[max(0, -sz):max(0, -sz) + src.shape[0], max(0, -sx):max(0, -sx) + src.shape[1]] = src
+    grid[...] = moved
+
+
 #: Samples of a viewing ray that :func:`_clear_rays` computes at a time (the columns of its scratch).
 _RAY_CHUNK = 64
 
@@ -832,10 +842,7 @@ class LocalObstacleMap:
         sx = int(round((x - cx) / res))
         sz = int(round((z - cz) / res))
         for arr in (self.evidence, self.top_m):
-            moved = np.zeros_like(arr)
-            src = arr[max(0, sz):self.n + min(0, sz), max(0, sx):self.n + min(0, sx)]
-            moved[max(0, -sz):max(0, -sz) + src.shape[0], max(0, -sx):max(0, -sx) + src.shape[1]] = src
-            arr[...] = moved
+            _shift_grid(arr, sx, sz)
         self.origin = self.origin + np.array([sx * res, sz * res])
 
     # -- update
