@@ -102,6 +102,12 @@ def test_simulate_bad_controller_exits_2_with_one_line(capsys):
 
 
 
+def test_simulate_unseen_cost_below_one_exits_2_with_one_line(capsys):
+    code, out, err = run(["simulate", "--rooms", 1, "--unseen-cost", "0.5"], capsys)
+    lines = err.strip().splitlines()
+    assert code == 2 and len(lines) == 1 and "plan_unseen_cost must be at least 1" in lines[0]
+
+
 def test_simulate_look_first_without_the_arcs_exits_2_with_one_line(capsys):
     code, out, err = run(["simulate", "--rooms", 1, "--look-first"], capsys)
     lines = err.strip().splitlines()

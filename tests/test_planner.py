@@ -94,6 +94,36 @@ def test_open_space_is_straight_and_fast():
     assert ms < 25.0  # a few ms on the project's machine; loose for a loaded CI
 
 
+class _SeenLeftHalf:
+    """Ground seen where x < 0 (a stand-in for policy.SeenGround: same method)."""
+
+    def seen_at(self, xz):
+        return np.asarray(xz, float)[:, 0] < 0.0
+
+
+def crossing_x(plan, z):
+    return float(plan.path_xz[int(np.argmin(np.abs(plan.path_xz[:, 1] - z))), 0])
+
+
+def test_unseen_ground_costs_more():
+    # a wall across z = 2 with two 0.7 m gaps, at x = -1.5 and at x = +1.0; the start and the
+    # goal at x = 0.3: the right gap is the shorter way, but only the left half was seen
+    pts = np.vstack([line((-4.0, 2.0), (-1.85, 2.0)), line((-1.15, 2.0), (0.65, 2.0)),
+                     line((1.35, 2.0), (4.0, 2.0))])
+    start, goal = (0.3, 0.0), (0.3, 4.0)
+    plain = GridPlanner().plan(pts, start, goal)
+    assert plain.found and abs(crossing_x(plain, 2.0) - 1.0) < 0.2
+    # unseen_cost 1 (or no seen ground) changes nothing
+    same = GridPlanner().plan(pts, start, goal, seen=_SeenLeftHalf(), unseen_cost=1.0)
+    np.testing.assert_array_equal(same.path_xz, plain.path_xz)
+    seen_way = GridPlanner().plan(pts, start, goal, seen=_SeenLeftHalf(), unseen_cost=3.0)
+    assert seen_way.found and abs(crossing_x(seen_way, 2.0) + 1.5) < 0.2
+    assert path_clearance(seen_way, pts) >= 0.25 - 1e-9
+    assert seen_way.length_m > plain.length_m + 0.5
+    with pytest.raises(ValueError, match="unseen_cost"):
+        GridPlanner().plan(pts, start, goal, seen=_SeenLeftHalf(), unseen_cost=0.5)
+
+
 def test_validation():
     with pytest.raises(ValueError, match="cell_m"):
         GridPlanner(cell_m=0.0)

@@ -202,3 +202,35 @@ def test_look_first_turns_in_place_to_look_and_says_so():
 def test_look_first_options_are_checked(kw, match):
     with pytest.raises(ValueError, match=match):
         PolicyConfig(**kw)
+
+
+# ------------------------------------------------- the planner's cost of unseen ground
+def _crossing_x(path_xz, z):
+    return float(path_xz[int(np.argmin(np.abs(path_xz[:, 1] - z))), 0])
+
+
+@pytest.mark.parametrize("controller", ["headings", "arcs"])
+def test_plan_unseen_cost_routes_through_ground_seen(controller):
+    # a wall across z = 1.5 with a 0.7 m gap straight ahead (in view) that ends at x = 1.2 (the
+    # open end lies outside the view); the goal beyond the wall, to the right: round the open
+    # end is shorter, through the gap is over ground the cameras have looked at
+    wall = np.vstack([_line((-3.0, 1.5), (-0.35, 1.5)), _line((0.35, 1.5), (1.2, 1.5))])
+
+    def route(**kw):
+        pol = MotionPolicy(PolicyConfig(controller=controller, goal_xz_m=(1.8, 3.0), plan_when_stuck_s=0.0, **kw))
+        pol.command(map_xz=wall, T_world_rig=np.eye(4), t_ns=0)
+        return pol
+
+    plain = route()
+    assert plain.seen is None and plain.plan.found
+    assert _crossing_x(plain.plan.path_xz, 1.5) > 1.2
+    pol = route(plan_unseen_cost=3.0)
+    assert pol.seen is not None and pol.plan.found
+    assert abs(_crossing_x(pol.plan.path_xz, 1.5)) < 0.35
+    assert pol.seen.seen_at(np.array([[0.0, 1.5], [1.6, 1.5]])).tolist() == [True, False]
+
+
+def test_plan_unseen_cost_is_checked():
+    assert PolicyConfig().plan_unseen_cost == 1.0
+    with pytest.raises(ValueError, match="plan_unseen_cost must be at least 1"):
+        PolicyConfig(plan_unseen_cost=0.5)

@@ -335,6 +335,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="the policy's controller: corridor headings (default) or sampled arcs scored by the route")
     p.add_argument("--look-first", action="store_true", dest="look_first",
                    help="arcs only: drive only over ground the cameras have looked at (turn to look first)")
+    p.add_argument("--unseen-cost", type=_float, default=1.0, dest="unseen_cost", metavar="X",
+                   help="the route's cost of ground the cameras have not looked at, times that of seen ground "
+                        "(>= 1; default 1: the same)")
     p.add_argument("--json", dest="json_out", metavar="PATH")
     p.add_argument("--quiet", action="store_true")
 
@@ -442,7 +445,8 @@ def _dispatch(args) -> int:
                                 workers=args.workers, compare_stereobm=args.compare_stereobm,
                                 static=tuple(args.static), agents=args.agents, side_probes=args.side_probes,
                                 video_rooms=args.video_rooms, controller=args.controller,
-                                look_first=args.look_first, json_out=args.json_out, quiet=args.quiet)
+                                look_first=args.look_first, unseen_cost=args.unseen_cost,
+                                json_out=args.json_out, quiet=args.quiet)
     if cmd == "calibrate":
         from .calibration import command_calibrate
 

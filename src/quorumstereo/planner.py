@@ -19,7 +19,10 @@ simulator; any frame will do as long as the points, the start and the goal share
    (:func:`cv2.distanceTransform`, exact Euclidean) says where the robot's centre may go: a
    cell nearer than ``clearance_m`` (the robot's half-width plus a small margin) is lethal;
    between ``clearance_m`` and ``comfort_m`` a cell costs up to ``1 + comfort_weight`` times
-   its length, so that paths keep to the middle of gaps when they can.
+   its length, so that paths keep to the middle of gaps when they can. Given the ground seen
+   so far (``plan(..., seen=, unseen_cost=)``), a cell not seen costs ``unseen_cost`` times as
+   much: routes keep to ground the cameras have looked at when they can (behind a wall is
+   never seen).
 3. **Search.** Dijkstra from the goal (every free cell within ``goal_tolerance_m`` of it is a
    source) over the 8-connected free cells gives each cell its cost to go (compiled with numba;
    a few milliseconds for a room). From the start, the path descends that field. A start inside
@@ -353,13 +356,18 @@ class GridPlanner:
         self.stick = float(stick)
         self.stick_m = float(stick_m)
 
-    def plan(self, points_xz, start_xz, goal_xz, previous: Plan | None = None) -> Plan:
+    def plan(self, points_xz, start_xz, goal_xz, previous: Plan | None = None, *, seen=None,
+             unseen_cost: float = 1.0) -> Plan:
         """A path from ``start_xz`` to ``goal_xz`` around ``points_xz`` ((N, 2), same frame).
 
         ``previous``: the last plan; cells within ``stick_m`` of its path cost ``1 - stick``
         times as much, so that a replan keeps to the way already taken unless another is
         clearly shorter (without it, two ways of nearly equal length round an obstacle make
         the route, and the robot, swing from one to the other as the map changes).
+
+        ``seen``: the ground looked at so far, anything with a ``seen_at((N, 2) xz) -> (N,)
+        bool`` method in the same frame (:class:`quorumstereo.policy.SeenGround`); a cell whose
+        centre is not seen costs ``unseen_cost`` (>= 1) times as much.
         """
         import time
 
@@ -402,6 +410,12 @@ class GridPlanner:
             r = max(1, int(round(self.stick_m / c)))
             mark = cv2.dilate(mark, np.ones((2 * r + 1, 2 * r + 1), np.uint8))
             step = np.where(mark > 0, step * (1.0 - self.stick), step)
+        if seen is not None and unseen_cost != 1.0:
+            if not (math.isfinite(unseen_cost) and unseen_cost >= 1.0):
+                raise ValueError(f"unseen_cost must be a finite number >= 1; got {unseen_cost!r}")
+            centres = lo + (np.stack(np.mgrid[0:nx, 0:nz], axis=-1).reshape(-1, 2) + 0.5) * c
+            is_seen = np.asarray(seen.seen_at(centres), bool).reshape(nx, nz)
+            step = np.where(is_seen, step, step * float(unseen_cost))
         step = np.where(lethal, np.inf, step)
 
         def cell_of(p):

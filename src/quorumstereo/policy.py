@@ -211,6 +211,13 @@ class PolicyConfig:
         turning to and fro in front of it.
     plan_comfort_m : float
         Paths prefer to keep this far from points (between the two, cells cost more).
+    plan_unseen_cost : float
+        Each cell of ground the cameras have not looked at (:class:`SeenGround`) costs the
+        planner this many times as much (1: no difference, unknown ground is as good as seen
+        ground). The ground behind a wall is never seen, so a route round the far end of the
+        part of a wall seen so far costs more than one through the room: without it the route
+        often left the room through unknown ground beyond a wall, and the robot drove back
+        and forth towards the wall's end (rendered room 103 #12, dev, perfect perception).
     plan_lookahead_m : float
         The point steered at lies up to this far from the robot: among the points a straight
         segment reaches without entering the clearance, the one of least length plus cost to
@@ -282,6 +289,7 @@ class PolicyConfig:
     plan_clearance_m: float = 0.25
     plan_comfort_m: float = 0.45
     plan_lookahead_m: float = 1.2
+    plan_unseen_cost: float = 1.0
     controller: str = "headings"
     look_first: bool = False
     view_half_angle_deg: float = 28.0
@@ -319,6 +327,9 @@ class PolicyConfig:
         if self.plan_comfort_m < self.plan_clearance_m:
             raise ValueError(f"plan_comfort_m ({self.plan_comfort_m}) must not be smaller than plan_clearance_m "
                              f"({self.plan_clearance_m})")
+        if self.plan_unseen_cost < 1.0:
+            raise ValueError(f"plan_unseen_cost must be at least 1 (1: unseen ground costs what seen ground "
+                             f"does); got {self.plan_unseen_cost}")
         if not isinstance(self.look_first, (bool, np.bool_)):
             raise ValueError(f"look_first must be True or False; got {self.look_first!r}")
         object.__setattr__(self, "look_first", bool(self.look_first))
@@ -805,7 +816,7 @@ class SeenGround:
     further away before, or as the turn swept the middle of the views over it. Seen is not
     free: obstacles seen there are known by their points; ground not seen is ground the
     locator has had no chance to find anything on. :class:`MotionPolicy` keeps one when
-    ``PolicyConfig.look_first`` is set.
+    ``PolicyConfig.look_first`` is set, or ``plan_unseen_cost`` is above 1.
 
     Parameters
     ----------
@@ -1327,11 +1338,12 @@ class MotionPolicy:
         self._route_on = False  # following a route (after no progress by the straight bearing)
         self._progress = None  # (least straight distance to the goal so far, time it was reached)
         self._arc_field = (None, None)  # (the plan, its cost to go for the arcs: _arc_field)
-        self._seen = None  # SeenGround, with look_first
+        self._seen = None  # SeenGround, with look_first or plan_unseen_cost
 
     @property
     def seen(self) -> "SeenGround | None":
-        """The ground seen so far (:class:`SeenGround`, with ``look_first`` and the arcs), or ``None``."""
+        """The ground seen so far (:class:`SeenGround`, with ``look_first`` and the arcs, or with
+        ``plan_unseen_cost`` above 1), or ``None``."""
         return self._seen
 
     @property
@@ -1363,7 +1375,9 @@ class MotionPolicy:
 
                 self._planner = GridPlanner(clearance_m=cfg.plan_clearance_m, comfort_m=cfg.plan_comfort_m)
             world = xz[:, 0:1] * T[[0, 2], 0][None, :] + xz[:, 1:2] * T[[0, 2], 2][None, :] + pos[None, :]
-            self._plan = self._planner.plan(world, pos, cfg.goal_xz_m, previous=self._plan)
+            self._plan = self._planner.plan(world, pos, cfg.goal_xz_m, previous=self._plan,
+                                            seen=self._seen if cfg.plan_unseen_cost > 1.0 else None,
+                                            unseen_cost=cfg.plan_unseen_cost)
             self._plan_t = t_s
         plan = self._plan
         if not plan.found:
@@ -1455,20 +1469,23 @@ class MotionPolicy:
             arcs = cfg.controller == "arcs"
             if arcs:
                 self._route_on = True  # the arcs are scored by the route's cost to go: from the start
+            if (arcs and cfg.look_first) or cfg.plan_unseen_cost > 1.0:
+                # the ground seen so far, this frame's view included: for the arcs (look_first)
+                # and for the planner's cost of unseen ground
+                if self._seen is None:
+                    self._seen = SeenGround(cfg)
+                self._seen.observe(T, xz[tag != TAG_MAP])
             route = self._route(xz, tag, T, t_s)
             if t_s is not None and cfg.stuck_time_s > 0:
                 escape = self._escape_bearing(xz, T, yaw, t_s, None if route is None else route[0])
         cmd = None
-        if arcs and cfg.look_first:
-            if self._seen is None:
-                self._seen = SeenGround(cfg)
-            self._seen.observe(T, xz[tag != TAG_MAP])
         if escape is None and arcs and self._plan is not None and self._plan.found:
             if self._arc_field[0] is not self._plan:
                 self._arc_field = (self._plan, _arc_field(self._plan))
             cmd = _arc_decide(xz, tag, cfg, self._plan, T, field_m=self._arc_field[1], t_ns=t_ns,
                               previous_w=None if self._prev_cmd is None else self._prev_cmd.angular_rps,
-                              route_note=None if route is None else route[1], seen=self._seen)
+                              route_note=None if route is None else route[1],
+                              seen=self._seen if cfg.look_first else None)
         if cmd is None and escape is None:
             cmd = _decide_xz(xz, tag, cfg, goal_bearing_rad=goal_bearing_rad, T_world_rig=T_world_rig,
                              previous_heading_rad=prev, t_ns=t_ns, route=route)

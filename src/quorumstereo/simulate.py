@@ -1416,8 +1416,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
                      engine: str = "bacteria", rig: str | None = None, max_steps: int = 600,
                      size=None, workers: int = 1, compare_stereobm: bool = False, static=(3, 8),
                      agents: int | None = None, side_probes: int | None = None, video_rooms: int = 1,
-                     controller: str = "headings", look_first: bool = False, json_out: str | None = None,
-                     quiet: bool = False) -> int:
+                     controller: str = "headings", look_first: bool = False, unseen_cost: float = 1.0,
+                     json_out: str | None = None, quiet: bool = False) -> int:
     """``quorumstereo simulate``: drive random rooms and print (and write) the results.
 
     Parameters
@@ -1451,6 +1451,8 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
         The policy's controller (``PolicyConfig.controller``).
     look_first : bool
         ``PolicyConfig.look_first`` (with the arcs): drive only over ground seen.
+    unseen_cost : float
+        ``PolicyConfig.plan_unseen_cost``: the route's cost of ground not seen (>= 1; 1: as seen).
     json_out : str, optional
         Per-room results and the summaries, as JSON (``-``: stdout).
     quiet : bool
@@ -1478,7 +1480,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
     lcfg = LocatorConfig(**{k: v for k, v in (("agents", agents), ("side_probes", side_probes)) if v is not None})
     if look_first and controller != "arcs":
         raise ValueError("look_first needs the arc controller (controller='arcs')")
-    pcfg = PolicyConfig(controller=controller, look_first=look_first)
+    pcfg = PolicyConfig(controller=controller, look_first=look_first, plan_unseen_cost=unseen_cost)
     engines = [engine] + (["stereobm"] if compare_stereobm and engine != "stereobm" else [])
     prog = None if quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     t0 = time.perf_counter()
