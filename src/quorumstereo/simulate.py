@@ -1166,7 +1166,7 @@ class _Animation:
               cmd: Command, path, collisions, clear_now, plan=None, seen=None):
         img = np.full((self.h, self.w, 3), 255, np.uint8)
         x_lo, x_hi, z_lo, z_hi = self.room.bounds
-        if seen is not None:  # the ground the cameras have looked at (look_first), faintly green
+        if seen is not None:  # the ground the cameras have looked at (look_first, plan_unseen_cost), faintly green
             v, u = np.mgrid[0:self.h - self.panel, 0:self.w]
             wx, wz = (u - self.ox) / self.scale, (self.oz - v) / self.scale
             mask = seen.seen_at(np.c_[wx.ravel(), wz.ravel()]).reshape(u.shape)
