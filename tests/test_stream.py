@@ -64,6 +64,46 @@ def test_carried_over_bacteria_whose_surface_moved_run_the_local_tests_only(rig,
         qs.LocatorConfig(track_local_px=-1.0)
 
 
+def test_fresh_bacteria_on_a_tracked_surface_run_the_local_tests_only(rig, approach):
+    # immigrants that settle beside a carried-over point reported this frame, at its
+    # disparity, are on its surface: with tracked_neighbour_px they skip the whole-ray tests,
+    # which costs fewer window evaluations and keeps the points as accurate
+    evals, n_points = {}, {}
+    for px in (0.0, 6.0):
+        loc = qs.Locator(rig, qs.LocatorConfig(tracked_neighbour_px=px))
+        evals[px] = n_points[px] = 0
+        for k, pair in enumerate(approach):
+            res = loc.update(pair.left, pair.right, T_world_rig=_pose(0.05 * k))
+            assert _acc5(res, pair) >= 0.97
+            if k:
+                evals[px] += res.stats["window_evaluations"]
+                n_points[px] += len(res)
+                assert [o for o in res.obstacles if abs(o.nearest_distance - (2.0 - 0.05 * k)) < 0.05]
+    assert evals[6.0] < 0.95 * evals[0.0]
+    assert n_points[6.0] >= 0.9 * n_points[0.0]
+    with pytest.raises(ValueError, match="tracked_neighbour_px must be a non-negative number"):
+        qs.LocatorConfig(tracked_neighbour_px=-1.0)
+
+
+def test_near_tracked_kernel_matches_a_plain_loop():
+    from quorumstereo.colony import STATE_REPORTED, STATE_REJECTED_FINE, _near_tracked
+
+    rng = np.random.default_rng(3)
+    n = 60
+    bu, bv = rng.uniform(0, 100, n), rng.uniform(0, 80, n)
+    bd = rng.uniform(10, 40, n)
+    bstate = np.where(rng.random(n) < 0.7, STATE_REPORTED, STATE_REJECTED_FINE).astype(np.int64)
+    for _ in range(200):
+        u, v, d = rng.uniform(0, 100), rng.uniform(0, 80), rng.uniform(10, 40)
+        k = int(rng.integers(0, n + 1))
+        slow = any(bstate[j] == STATE_REPORTED and abs(bu[j] - u) <= 8.0 and abs(bv[j] - v) <= 8.0
+                   and abs(bd[j] - d) <= 1.0 for j in range(k))
+        assert _near_tracked(bu, bv, bd, bstate, k, u, v, d, 8.0) == slow
+    # on the boundary: within means <=
+    assert _near_tracked(np.array([10.0]), np.array([10.0]), np.array([20.0]), np.array([STATE_REPORTED]), 1,
+                         18.0, 2.0, 21.0, 8.0)
+
+
 def test_stream_frames_run_stream_iterations_rounds(rig, approach):
     def rounds(stream_iterations):
         loc = qs.Locator(rig, qs.LocatorConfig(seed=0, iterations=6, stop_fraction=0.0,

@@ -79,7 +79,7 @@ EngineParams = namedtuple("EngineParams", [
     "use_box", "x_lo", "x_hi", "y_lo", "y_hi", "z_lo", "z_hi",
     "iterations", "settle", "h", "T", "p_quorum", "quorum_bonus",
     "refine_r", "uniqueness", "lr_tol", "min_similarity", "texture_min", "texture_scale",
-    "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local",
+    "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local", "track_near",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
     "p_entry", "entry_strip", "receptor_half_u", "base_max", "side_probes", "side_similarity",
 ])
@@ -777,6 +777,16 @@ def _sort_by_depth(order, work, m):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
+def _near_tracked(bu, bv, bd, bstate, n, u, v, d, px):
+    """Whether one of the first ``n`` bacteria (the carried-over ones) is already reported
+    within ``px`` pixels of ``(u, v)`` in both directions, at disparity ``d`` within 1 px."""
+    for j in range(n):
+        if bstate[j] == STATE_REPORTED and abs(bu[j] - u) <= px and abs(bv[j] - v) <= px and abs(bd[j] - d) <= 1.0:
+            return True
+    return False
+
+
+@njit(cache=True, nogil=True, _nrt=False)
 def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
     """Place bacterium ``i`` where the last frame left it and climb its ray from there
     (``margin_u``: its least distance from a side border, ``margin`` from the top and bottom).
@@ -1353,6 +1363,8 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             # a carried-over bacterium that climbed a little (its surface moved) needs the
             # local tests only: the whole ray was tested where it came from
             local = bstate[i] == STATE_SEEDED and abs(work[i, 8]) <= p.track_local
+            if not local and bstate[i] != STATE_SEEDED and p.track_near > 0.0:
+                local = _near_tracked(bu, bv, bd, bstate, n_seeds, bu[i], bv[i], d, p.track_near)
             acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local, b)
         bfit[i] = conf
         if ok and acc_ok:

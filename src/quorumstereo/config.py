@@ -169,6 +169,13 @@ class LocatorConfig:
         surface moved) runs the local final tests only (similarity, texture, the fine
         left-right test and the receptors), not the whole-ray ones (uniqueness, the coarse
         left-right test) it passed where it came from; 0 runs them all.
+    tracked_neighbour_px : float
+        In a stream, a fresh bacterium (an immigrant, or one that moved to a group) that settles
+        within this many pixels (in both image directions) of a carried-over point already
+        reported this frame, at its disparity within 1 px, is on that point's surface: it runs
+        the local final tests only, as ``track_local_px`` does, not the whole-ray ones that
+        surface passed where the point was first found. 0 runs them all. Single pairs
+        (:func:`quorumstereo.locate`) have no carried-over points and are not affected.
     side_probes : int
         Slanted searches a frame for side faces (the bacteria engine; 0, the default: none): from
         the reported points, probes to the left and right try windows stretched along a
@@ -244,6 +251,7 @@ class LocatorConfig:
     receptor_tolerance_px: float = 0.5
     track_tolerance_px: float = 0.5
     track_local_px: float = 2.0
+    tracked_neighbour_px: float = 6.0
     vertical_offset_px: int | str = 0
     max_vertical_offset_px: int = 4
     floor_tolerance_m: float = 0.06
@@ -285,7 +293,7 @@ class LocatorConfig:
             _positive(name, getattr(self, name))
         for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
                      "barren_repulsion", "receptor_tolerance_px", "track_tolerance_px",
-                     "track_local_px", "flat_receptor_std"):
+                     "track_local_px", "tracked_neighbour_px", "flat_receptor_std"):
             _non_negative(name, getattr(self, name))
         for name in ("quorum_share", "recruit_share", "stop_fraction", "uniqueness", "immigration",
                      "entry_immigration"):

@@ -94,7 +94,7 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         tumble_tries=int(config.tumble_tries), check_level=int(check_level),
         receptor_half=2,
         receptor_tol=float(config.receptor_tolerance_px), track_tol=float(config.track_tolerance_px),
-        track_local=float(config.track_local_px),
+        track_local=float(config.track_local_px), track_near=float(config.tracked_neighbour_px),
         d_guard=float(d_guard), use_floor=bool(use_box and config.avoid_floor), floor_tol=float(config.floor_tolerance_m),
         floor_y=float(-rig.mount_height_m) if rig.mount_height_m is not None else 0.0,
         p_recruit=float(config.recruit_share), unique_half=(int(math.ceil(d_max - d_guard)) + 1 if config.uniqueness_span_px is None
