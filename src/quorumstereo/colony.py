@@ -24,6 +24,9 @@ One colony run (:func:`run_colony`) does, on an image pyramid:
 4. **Coarse to fine.** Settled bacteria climb again at each finer level with a short scan
    around their depth, then a parabola gives sub-pixel disparity, the full-resolution window
    gives the final similarity, and a left-right check from the right image confirms it.
+   In a stream, a bacterium carried over from the last frame onto the same surface, or a
+   fresh one that settles beside such a point at its depth, takes the local tests only (the
+   whole-ray ones were passed where that surface was first found).
 5. **Side faces** (:func:`_side_faces`): from the reported points, probes beside them match
    windows stretched along the slant of a vertical plane seen obliquely (the side of a box the
    robot is about to pass), which no upright window matches; a face that matches grows.
@@ -778,8 +781,10 @@ def _sort_by_depth(order, work, m):
 
 @njit(cache=True, nogil=True, _nrt=False)
 def _near_tracked(bu, bv, bd, bstate, n, u, v, d, px):
-    """Whether one of the first ``n`` bacteria (the carried-over ones) is already reported
-    within ``px`` pixels of ``(u, v)`` in both directions, at disparity ``d`` within 1 px."""
+    """Whether one of the first ``n`` bacteria (the carried-over share of a stream frame:
+    those that started from the last frame's points, or immigrated in place of one that lost
+    its match) is already reported within ``px`` pixels of ``(u, v)`` in both directions, at
+    disparity ``d`` within 1 px."""
     for j in range(n):
         if bstate[j] == STATE_REPORTED and abs(bu[j] - u) <= px and abs(bv[j] - v) <= px and abs(bd[j] - d) <= 1.0:
             return True
