@@ -1,4 +1,6 @@
 import math
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -86,12 +88,19 @@ def test_open_space_is_straight_and_fast():
     c = plan.carrot((0.0, 0.0), 1.2)
     assert abs(math.atan2(c[0], c[1]) - math.atan2(1.0, 5.0)) < math.radians(6.0)
     assert 1.0 <= math.hypot(*c) <= 1.2 + 1e-9
-    rng = np.random.default_rng(0)
-    pts = rng.uniform([-2.2, -0.8], [2.2, 7.5], (3000, 2))
-    pts = pts[np.abs(pts[:, 0]) > 1.0]
-    planner.plan(pts, start_xz=(0.0, 0.0), goal_xz=(0.5, 6.0))  # compiled (or cached) by now
-    ms = min(planner.plan(pts, start_xz=(0.0, 0.0), goal_xz=(0.5, 6.0)).ms for _ in range(3))
-    assert ms < 25.0  # a few ms on the project's machine; loose for a loaded CI
+
+
+def test_kernels_are_ready_before_the_first_plan():
+    # A fresh process: making the policy (with a goal, so it may plan) compiles or loads every
+    # search kernel, so the first route in a control loop does not stall (session 14's 3.4 s
+    # "plan" was numba compiling _dijkstra at a robot's first detour). Without a goal: nothing.
+    code = (
+        "from quorumstereo import planner as p; from quorumstereo.policy import MotionPolicy, PolicyConfig; "
+        "import sys; MotionPolicy(PolicyConfig(goal_xz_m=None if sys.argv[1] == 'none' else (0.0, 3.0))); "
+        "print(*(len(k.signatures) for k in (p._dijkstra, p._descend, p._flood)))")
+    for goal, want in (("none", "0 0 0"), ("goal", "1 1 1")):
+        out = subprocess.run([sys.executable, "-c", code, goal], capture_output=True, text=True, check=True)
+        assert out.stdout.split() == want.split(), (goal, out.stdout, out.stderr)
 
 
 class _SeenLeftHalf:

@@ -319,3 +319,15 @@ def test_command_bench_stream_several_sequences(tmp_path):
     assert all("tracking" in d for d in doc["sequences"])
     with pytest.raises(ValueError, match="unknown sequence nope; choices: approach"):
         command_bench_stream(sequence="approach,nope", frames=3, size=(160, 120), stdout=out, stderr=err)
+
+
+def test_cli_bench_stream_sequence_seed(tmp_path, capsys):
+    from quorumstereo.cli import main
+
+    path = tmp_path / "b.json"
+    args = ["bench", "--stream", "--sequence", "appear", "--frames", "3", "--size", "160x120", "--warmup", "1",
+            "--json", str(path)]
+    assert main(args + ["--sequence-seed", "4"]) == 0
+    assert json.loads(path.read_text())["seed"] == 4 and "tracking, appear (seed 4" in capsys.readouterr().out
+    assert main(args) == 0
+    assert json.loads(path.read_text())["seed"] == 1

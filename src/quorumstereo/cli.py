@@ -250,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", type=_positive_int, default=60, help="with --stream: frames rendered")
     p.add_argument("--size", default="800x600", help="with --stream: WxH")
     p.add_argument("--warmup", type=int, default=10, help="with --stream: frames before steady state")
+    p.add_argument("--sequence-seed", type=int, default=1, metavar="S",
+                   help="with --stream: the rendered sequences' seed (1, the default, is the one the README reports)")
     _add_search_options(p)
 
     p = sub.add_parser("run", help="process a live or recorded stream: tracked obstacles as JSON lines")
@@ -404,7 +406,7 @@ def _dispatch(args) -> int:
         except ValueError:
             raise UsageError(f"--size must be WxH, got {args.size!r}") from None
         return command_bench_stream(sequence=args.sequence, frames=args.frames, size=(w, h), warmup=args.warmup,
-                                    json_out=args.json_out, config=_config_from_args(args))
+                                    json_out=args.json_out, config=_config_from_args(args), seed=args.sequence_seed)
     if cmd == "run":
         from .stream import command_run
 

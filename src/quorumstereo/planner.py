@@ -36,6 +36,11 @@ simulator; any frame will do as long as the points, the start and the goal share
 No path (the goal walled off by known points, or the start boxed in): :attr:`Plan.found` is
 ``False`` and :attr:`Plan.reason` says why.
 
+The kernels are compiled (or loaded from numba's cache) when the first :class:`GridPlanner` is
+made (:func:`warm_up`), not at its first plan: a control loop that meets its first obstacle
+would otherwise stall there, for about 2.5 s on a cold cache (a fresh install) and a few
+milliseconds from the cache.
+
 Examples
 --------
 >>> import numpy as np
@@ -55,7 +60,7 @@ import cv2
 import numpy as np
 from numba import njit
 
-__all__ = ["GridPlanner", "Plan"]
+__all__ = ["GridPlanner", "Plan", "warm_up"]
 
 _SQRT2 = math.sqrt(2.0)
 
@@ -304,6 +309,25 @@ class Plan:
         return -1
 
 
+_WARM = False
+
+
+def warm_up() -> None:
+    """Compile, or load from numba's cache, every search kernel now (once per process).
+
+    :class:`GridPlanner` calls it when it is made, so that no plan in a control loop pays for
+    it; one kernel (the escape from a lethal start) may otherwise first run many minutes in.
+    """
+    global _WARM
+    if _WARM:
+        return
+    free = np.ones((3, 3), bool)
+    field = _dijkstra(np.ones((3, 3)), np.zeros((1, 2), np.int64))
+    _descend(field, 2, 2, 8)
+    _flood(free, 1, 1, 1)
+    _WARM = True
+
+
 class GridPlanner:
     """Shortest paths on an inflated occupancy grid of obstacle points (see the module).
 
@@ -355,6 +379,7 @@ class GridPlanner:
             raise ValueError(f"stick must be in [0, 1); got {stick!r}")
         self.stick = float(stick)
         self.stick_m = float(stick_m)
+        warm_up()
 
     def plan(self, points_xz, start_xz, goal_xz, previous: Plan | None = None, *, seen=None,
              unseen_cost: float = 1.0) -> Plan:

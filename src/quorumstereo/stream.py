@@ -633,6 +633,8 @@ def command_bench_stream(*, sequence: str = "approach", frames: int = 60, size: 
     ``sequence``: a name of :data:`quorumstereo.sequences.SEQUENCES`, several separated by
     commas, or ``all``; the JSON file holds one result, or ``{"sequences": [...]}`` for several.
     ``poses``: feed the rig's poses to the stream (default: for sequences where the robot moves).
+    ``seed``: the rendered sequences' seed (``bench --stream --sequence-seed``; the colony's own
+    seed is ``config.seed``, the CLI's ``--seed``).
     """
     from .rig import atomic_write_text
     from .sequences import SEQUENCES
