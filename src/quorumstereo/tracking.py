@@ -754,6 +754,9 @@ class ObstacleTracker:
         if not isinstance(self.config, TrackerConfig):
             raise TypeError(f"config must be a TrackerConfig, got {type(self.config).__name__}")
         self.reset()
+        from .warmup import warm_up
+
+        warm_up()  # the kernels now, not when the first obstacle appears (quorumstereo.warmup)
 
     def reset(self) -> None:
         """Forget every track (ids start again at 0)."""

@@ -815,6 +815,9 @@ class LocalObstacleMap:
         self._ray_scratch = np.empty((3, _RAY_CHUNK))
         self._cand = np.empty(4 * n, np.int64)
         self._cw = np.empty((4 * n, 3))
+        from .warmup import warm_up
+
+        warm_up()  # the kernels now, not when the first obstacle appears (quorumstereo.warmup)
 
     # -- geometry
     def _cells(self, xz: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

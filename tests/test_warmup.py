@@ -1,0 +1,68 @@
+"""Kernels of a control loop are compiled (or loaded from numba's cache) before the loop runs."""
+
+import json
+import subprocess
+import sys
+
+# A fresh process: make the tracker and the map, note which kernels are ready, run a real
+# stream (a box crossing the view, cut by its side border, tracked with poses), and list the
+# kernels that only became ready inside the loop: numba compiled (or, with a warm cache,
+# loaded) them at a frame, the stall quorumstereo.warmup exists to move out of the loop.
+_SCRIPT = r"""
+import json, sys
+import numpy as np
+from numba.core.registry import CPUDispatcher
+import quorumstereo as qs
+from quorumstereo import tracking, warmup, worldmap
+from quorumstereo.sequences import make_sequence
+
+def ready():
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in (tracking, worldmap) for k, v in vars(m).items()
+            if isinstance(v, CPUDispatcher) and v.__module__ == m.__name__}
+
+if sys.argv[1] == "off":
+    warmup._STATE["done"] = True  # as if warmed up already: nothing runs before the loop
+rig = qs.StereoRig.seed().scaled(320, 240)
+spec = make_sequence("crossing", rig=rig, frames=14, seed=2)
+loc, trk, omap = qs.Locator(rig), tracking.ObstacleTracker(), worldmap.LocalObstacleMap()
+before = ready()
+for pair, truth in spec.frames():
+    res = loc.update(pair.left, pair.right, truth.t_ns, T_world_rig=truth.T_world_rig)
+    trk.update(res, truth.t_ns, T_world_rig=truth.T_world_rig)
+    omap.update(res, truth.T_world_rig, truth.t_ns)
+after = ready()
+print(json.dumps({"before": before, "late": sorted(k for k in after if after[k] > before[k])}))
+"""
+
+
+def _run(mode):
+    out = subprocess.run([sys.executable, "-c", _SCRIPT, mode], capture_output=True, text=True, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_tracker_and_map_kernels_are_ready_before_the_first_obstacle():
+    warm = _run("on")
+    assert warm["late"] == []
+    for k in ("_group_stats", "_kf_predict", "_kf_update", "_kf_nis", "_stats_into"):
+        assert warm["before"][f"quorumstereo.tracking.{k}"] >= 1, k
+    for k in ("_finite_rows", "_add_points", "_apply_misses"):
+        assert warm["before"][f"quorumstereo.worldmap.{k}"] >= 1, k
+    # without the warm-up the same stream readies them inside the loop
+    cold = _run("off")
+    assert {"quorumstereo.tracking._group_stats", "quorumstereo.tracking._kf_update",
+            "quorumstereo.worldmap._add_points"} <= set(cold["late"])
+
+
+def test_warm_up_runs_once_per_process(monkeypatch):
+    from quorumstereo import warmup
+
+    calls = []
+    real = warmup._frames
+    monkeypatch.setattr(warmup, "_frames", lambda: calls.append(1) or real())
+    monkeypatch.setitem(warmup._STATE, "done", False)
+    warmup.warm_up()
+    warmup.warm_up()
+    from quorumstereo.tracking import ObstacleTracker
+
+    ObstacleTracker()
+    assert calls == [1] and warmup._STATE == {"done": True, "running": False}
