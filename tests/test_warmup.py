@@ -5,7 +5,8 @@ import subprocess
 import sys
 
 # A fresh process: make the tracker and the map, note which kernels are ready, run a real
-# stream (a box crossing the view, cut by its side border, tracked with poses), and list the
+# stream (two blank frames, then a box crossing the view, cut by its side border, tracked with
+# poses; the locator's own kernels compile on the first frame anyway), and list the
 # kernels that only became ready inside the loop: numba compiled (or, with a warm cache,
 # loaded) them at a frame, the stall quorumstereo.warmup exists to move out of the loop.
 _SCRIPT = r"""
@@ -13,11 +14,11 @@ import json, sys
 import numpy as np
 from numba.core.registry import CPUDispatcher
 import quorumstereo as qs
-from quorumstereo import tracking, warmup, worldmap
+from quorumstereo import colony, tracking, warmup, worldmap
 from quorumstereo.sequences import make_sequence
 
 def ready():
-    return {f"{m.__name__}.{k}": len(v.signatures) for m in (tracking, worldmap) for k, v in vars(m).items()
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in (colony, tracking, worldmap) for k, v in vars(m).items()
             if isinstance(v, CPUDispatcher) and v.__module__ == m.__name__}
 
 if sys.argv[1] == "off":
@@ -25,9 +26,12 @@ if sys.argv[1] == "off":
 rig = qs.StereoRig.seed().scaled(320, 240)
 spec = make_sequence("crossing", rig=rig, frames=14, seed=2)
 loc, trk, omap = qs.Locator(rig), tracking.ObstacleTracker(), worldmap.LocalObstacleMap()
-before = ready()
-for pair, truth in spec.frames():
-    res = loc.update(pair.left, pair.right, truth.t_ns, T_world_rig=truth.T_world_rig)
+blank = np.full((240, 320, 3), 128, np.uint8)
+for k, (pair, truth) in enumerate(spec.frames()):
+    left, right = (blank, blank) if k < 2 else (pair.left, pair.right)
+    res = loc.update(left, right, truth.t_ns, T_world_rig=truth.T_world_rig)
+    if k == 0:
+        before = ready()  # the colony's kernels are compiled now
     trk.update(res, truth.t_ns, T_world_rig=truth.T_world_rig)
     omap.update(res, truth.T_world_rig, truth.t_ns)
 after = ready()
@@ -50,7 +54,7 @@ def test_tracker_and_map_kernels_are_ready_before_the_first_obstacle():
     # without the warm-up the same stream readies them inside the loop
     cold = _run("off")
     assert {"quorumstereo.tracking._group_stats", "quorumstereo.tracking._kf_update",
-            "quorumstereo.worldmap._add_points"} <= set(cold["late"])
+            "quorumstereo.worldmap._add_points", "quorumstereo.colony._carry_over"} <= set(cold["late"])
 
 
 def test_warm_up_runs_once_per_process(monkeypatch):

@@ -12,7 +12,9 @@ the map 1.6 s; from the cache it still took 18, 23 and 8 ms, more than a 30 fps 
 poses) and a :class:`~quorumstereo.worldmap.LocalObstacleMap` over a few made-up frames that
 take every path whose kernels are compiled separately: two obstacles coming nearer, one cut by
 the view's side border, one in two fragments, one vanishing. Both classes call it when they are
-made (once per process), so a loop built from them pays before it starts. The planner warms its
+made (once per process), so a loop built from them pays before it starts; it also readies the
+locator's carry-over of points to the next frame (first run at the first frame after one with
+points: late, in a stream that starts on a blank view). The planner warms its
 own kernels (:func:`quorumstereo.planner.warm_up`). The colony's kernels depend on the pyramid's
 depth and compile on the first frame.
 """
@@ -76,11 +78,13 @@ def _frames():
 
 
 def warm_up() -> None:
-    """Run the tracker and the map over made-up frames, once per process (see the module)."""
+    """Run the tracker and the map over made-up frames, and the locator's carry-over once, once
+    per process (see the module)."""
     if _STATE["done"] or _STATE["running"]:
         return
     _STATE["running"] = True  # the tracker and the map made below must not warm up again
     try:
+        from .colony import carry_over_seeds
         from .tracking import ObstacleTracker
         from .worldmap import LocalObstacleMap
 
@@ -92,6 +96,9 @@ def warm_up() -> None:
         omap = LocalObstacleMap()
         for res, T, t_ns in frames:
             omap.update(res, T, t_ns)
+        # the locator's carry-over, first run at the first frame after one with points
+        res = frames[0][0]
+        carry_over_seeds(res.points, res.fitness, res.obstacle, np.zeros(len(res)), res.rig, 10)
         _STATE["done"] = True
     finally:
         _STATE["running"] = False
