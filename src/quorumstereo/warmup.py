@@ -21,7 +21,12 @@ depth and compile on the first frame.
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
+
+if TYPE_CHECKING:
+    from .result import LocateResult
 
 __all__ = ["warm_up"]
 
@@ -36,7 +41,7 @@ def _face(x0: float, x1: float, z: float, y0: float = -0.4, y1: float = -0.1, n:
     return np.c_[xs.ravel(), ys.ravel(), np.full(n * n, z)]
 
 
-def _frame(rig, volume, faces) -> "LocateResult":
+def _frame(rig, volume, faces) -> LocateResult:
     """A :class:`~quorumstereo.result.LocateResult` of the points of ``faces``, grouped for real."""
     from .obstacles import group_obstacles
     from .result import LocateResult
@@ -61,6 +66,7 @@ def _frames():
     def x_at(u_right: float, z: float) -> float:  # where the right image sees column u_right at depth z
         return (u_right - rig.cx1) * z / rig.fx + 0.5 * rig.baseline_m
 
+    x0, x1 = x_at(4.0, 1.6), x_at(60.0, 1.6)
     out = []
     for k in range(6):
         T = np.eye(4)
@@ -68,7 +74,6 @@ def _frames():
         faces = [_face(-0.3, 0.0, 1.2 - 0.02 * k)]
         if k < 5:  # a second obstacle, gone in the last frame (a miss)
             faces.append(_face(0.4, 0.8, 2.0 - 0.02 * k))
-        x0, x1 = x_at(4.0, 1.6), x_at(60.0, 1.6)
         if k == 2:  # a third at the right image's left border (cut by the side of the stereo view)
             faces.append(_face(x0, x1, 1.6, -0.4, 0.1))
         if k == 3:  # the same in two fragments, one above the other (apart in 3D, one footprint)
