@@ -1320,15 +1320,13 @@ class MotionPolicy:
         if not isinstance(self.config, PolicyConfig):
             raise TypeError(f"config must be a PolicyConfig, got {type(self.config).__name__}")
         self._planner = None
-        if self.config.plan_every_s > 0 and self.config.goal_xz_m is not None:
-            self._make_planner()  # now, not at the first route: that would stall the loop (planner.warm_up)
-        self.reset()
-
-    def _make_planner(self):
-        from .planner import GridPlanner
-
         cfg = self.config
-        self._planner = GridPlanner(clearance_m=cfg.plan_clearance_m, comfort_m=cfg.plan_comfort_m)
+        if cfg.plan_every_s > 0 and cfg.goal_xz_m is not None:  # it may plan (see _route)
+            from .planner import GridPlanner
+
+            # made now, not at the first route: its kernels would stall the loop there (planner.warm_up)
+            self._planner = GridPlanner(clearance_m=cfg.plan_clearance_m, comfort_m=cfg.plan_comfort_m)
+        self.reset()
 
     def reset(self) -> None:
         """Forget the last heading and the progress made."""
@@ -1378,8 +1376,6 @@ class MotionPolicy:
         pos = T[[0, 2], 3]
         if (self._plan is None or t_s is None or self._plan_t is None or t_s - self._plan_t >= cfg.plan_every_s - 1e-9
                 or t_s < self._plan_t):
-            if self._planner is None:
-                self._make_planner()
             world = xz[:, 0:1] * T[[0, 2], 0][None, :] + xz[:, 1:2] * T[[0, 2], 2][None, :] + pos[None, :]
             self._plan = self._planner.plan(world, pos, cfg.goal_xz_m, previous=self._plan,
                                             seen=self._seen if cfg.plan_unseen_cost > 1.0 else None,

@@ -57,11 +57,12 @@ def _frame(rig, volume, faces) -> LocateResult:
 
 def _frames():
     """``(result, T_world_rig, t_ns)`` of the made-up frames (the paper's rig, moving forward)."""
+    from .config import LocatorConfig
+    from .locator import search_volume
     from .rig import StereoRig
-    from .result import SearchVolume
 
     rig = StereoRig.seed()
-    volume = SearchVolume(x_m=(-1.5, 1.5), y_m=(-0.6, 1.5), z_m=(0.3, 3.0))  # the paper's box, as locate sets it
+    volume = search_volume(rig, LocatorConfig())
 
     def x_at(u_right: float, z: float) -> float:  # where the right image sees column u_right at depth z
         return (u_right - rig.cx1) * z / rig.fx + 0.5 * rig.baseline_m
