@@ -4,36 +4,37 @@ import json
 import subprocess
 import sys
 
-# A fresh process: make the tracker and the map, note which kernels are ready, run a real
-# stream (two blank frames, then a box crossing the view, cut by its side border, tracked with
-# poses; the locator's own kernels compile on the first frame anyway), and list the
-# kernels that only became ready inside the loop: numba compiled (or, with a warm cache,
-# loaded) them at a frame, the stall quorumstereo.warmup exists to move out of the loop.
+# A fresh process: make the stream's pipeline (quorumstereo run's StreamProcessor: locator,
+# tracker, and the map once poses come), note which kernels are ready, run a real stream (two
+# blank frames, then a box crossing the view, cut by its side border, tracked with poses), and
+# list the kernels that only became ready inside the loop: numba compiled (or, with a warm
+# cache, loaded) them at a frame, the stall quorumstereo.warmup exists to move out of the loop.
 _SCRIPT = r"""
 import json, sys
 import numpy as np
 from numba.core.registry import CPUDispatcher
 import quorumstereo as qs
-from quorumstereo import colony, tracking, warmup, worldmap
+from quorumstereo import colony, kernels, obstacles, preprocess, tracking, warmup, worldmap
 from quorumstereo.sequences import make_sequence
+from quorumstereo.stream import StreamProcessor
+
+MODULES = (colony, kernels, obstacles, preprocess, tracking, worldmap)
 
 def ready():
-    return {f"{m.__name__}.{k}": len(v.signatures) for m in (colony, tracking, worldmap) for k, v in vars(m).items()
+    return {f"{m.__name__}.{k}": len(v.signatures) for m in MODULES for k, v in vars(m).items()
             if isinstance(v, CPUDispatcher) and v.__module__ == m.__name__}
 
 if sys.argv[1] == "off":
     warmup._STATE["done"] = True  # as if warmed up already: nothing runs before the loop
+    warmup.warm_up_locator = lambda rig, config=None: None
 rig = qs.StereoRig.seed().scaled(320, 240)
 spec = make_sequence("crossing", rig=rig, frames=14, seed=2)
-loc, trk, omap = qs.Locator(rig), tracking.ObstacleTracker(), worldmap.LocalObstacleMap()
+proc = StreamProcessor(rig)
+before = ready()
 blank = np.full((240, 320, 3), 128, np.uint8)
 for k, (pair, truth) in enumerate(spec.frames()):
     left, right = (blank, blank) if k < 2 else (pair.left, pair.right)
-    res = loc.update(left, right, truth.t_ns, T_world_rig=truth.T_world_rig)
-    if k == 0:
-        before = ready()  # the colony's kernels are compiled now
-    trk.update(res, truth.t_ns, T_world_rig=truth.T_world_rig)
-    omap.update(res, truth.T_world_rig, truth.t_ns)
+    proc.process(left, right, truth.t_ns, T_world_rig=truth.T_world_rig)
 after = ready()
 print(json.dumps({"before": before, "late": sorted(k for k in after if after[k] > before[k])}))
 """
@@ -44,9 +45,11 @@ def _run(mode):
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_tracker_and_map_kernels_are_ready_before_the_first_obstacle():
+def test_stream_kernels_are_ready_before_the_first_frame():
     warm = _run("on")
     assert warm["late"] == []
+    for k in ("_colony", "_carry_over", "_gather"):
+        assert warm["before"][f"quorumstereo.colony.{k}"] >= 1, k
     for k in ("_group_stats", "_kf_predict", "_kf_update", "_kf_nis", "_stats_into"):
         assert warm["before"][f"quorumstereo.tracking.{k}"] >= 1, k
     for k in ("_finite_rows", "_add_points", "_apply_misses"):
@@ -54,7 +57,8 @@ def test_tracker_and_map_kernels_are_ready_before_the_first_obstacle():
     # without the warm-up the same stream readies them inside the loop
     cold = _run("off")
     assert {"quorumstereo.tracking._group_stats", "quorumstereo.tracking._kf_update",
-            "quorumstereo.worldmap._add_points", "quorumstereo.colony._carry_over"} <= set(cold["late"])
+            "quorumstereo.worldmap._add_points", "quorumstereo.colony._carry_over",
+            "quorumstereo.colony._colony"} <= set(cold["late"])
 
 
 def test_warm_up_runs_once_per_process(monkeypatch):

@@ -96,9 +96,12 @@ class StreamProcessor:
         from .locator import Locator
         from .tracking import ObstacleTracker
 
+        from . import warmup
+
         self.rig = rig
         self.rectifier = rectifier
         self.locator = Locator(rig, config or LocatorConfig())
+        warmup.warm_up_locator(rig, self.locator.config)  # its kernels ready before the first frame
         self.tracker = ObstacleTracker(tracker_config)
         self.map_config = map_config
         self.map = None

@@ -15,8 +15,13 @@ the view's side border, one in two fragments, one vanishing. Both classes call i
 made (once per process), so a loop built from them pays before it starts; it also readies the
 locator's carry-over of points to the next frame (first run at the first frame after one with
 points: late, in a stream that starts on a blank view). The planner warms its
-own kernels (:func:`quorumstereo.planner.warm_up`). The colony's kernels depend on the pyramid's
-depth and compile on the first frame.
+own kernels (:func:`quorumstereo.planner.warm_up`).
+
+The colony's kernels depend on the rig (the pyramid's depth), so :func:`warm_up_locator` runs a
+throw-away :class:`~quorumstereo.Locator` of the stream's rig and config over two made-up
+colour frames; :class:`~quorumstereo.stream.StreamProcessor` (``quorumstereo run``) calls it
+when it is made. Without it a live run's first frame took about 40 s on a fresh install (0.2 s
+from the cache, and 26 ms the next), while the camera's buffer filled with stale frames.
 """
 
 from __future__ import annotations
@@ -28,7 +33,7 @@ import numpy as np
 if TYPE_CHECKING:
     from .result import LocateResult
 
-__all__ = ["warm_up"]
+__all__ = ["warm_up", "warm_up_locator"]
 
 _STATE = {"done": False, "running": False}
 
@@ -108,3 +113,25 @@ def warm_up() -> None:
         _STATE["done"] = True
     finally:
         _STATE["running"] = False
+
+
+def warm_up_locator(rig, config=None) -> None:
+    """Run a throw-away :class:`~quorumstereo.Locator` of ``rig`` and ``config`` over two made-up
+    colour frames (a textured plane 1.5 m ahead), so that its kernels are compiled, or loaded from numba's cache, before a stream starts.
+
+    Cheap once they are (a few milliseconds); the stream's own locator is not touched.
+    """
+    import cv2
+
+    from .locator import Locator
+
+    rng = np.random.default_rng(0)
+    h, w = rig.height, rig.width
+    tex = cv2.GaussianBlur(rng.integers(0, 256, (h, w), dtype=np.uint8), (0, 0), 1.5)
+    tex = cv2.normalize(tex, None, 0, 255, cv2.NORM_MINMAX)
+    d = int(round(min(max(float(rig.disparity_from_depth(1.5)), 1.0), w / 4)))
+    left = cv2.cvtColor(tex, cv2.COLOR_GRAY2BGR)
+    right = np.ascontiguousarray(np.roll(left, -d, axis=1))
+    loc = Locator(rig, config)
+    for k in range(2):  # the first frame, then one that carries its points over
+        loc.update(left, right, k * _NS_PER_FRAME)
