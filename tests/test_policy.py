@@ -260,3 +260,25 @@ def test_route_only_once_the_straight_way_makes_no_progress():
         assert cmd.reason.route is None
     with pytest.raises(ValueError, match="plan_when_stuck_s"):
         PolicyConfig(plan_when_stuck_s=-1.0)
+
+
+def test_the_heading_fan_is_fixed_in_the_world():
+    # a wall 1.2 m ahead with a gap to the left, the goal beyond the wall to the right: the
+    # robot must choose a heading. Turned by a fraction of the fan's step, it must choose the
+    # same heading in the world: a fan fixed to the rig moved every corridor with the turn
+    # (and the policy dithered on the spot, turning left and right by turns)
+    from quorumstereo.worldmap import pose_matrix
+
+    wall = np.vstack([_line((-3.0, 1.2), (-0.9, 1.2)), _line((-0.2, 1.2), (3.0, 1.2))])
+    cfg = PolicyConfig(goal_xz_m=(1.0, 3.0))
+    chosen, free_goal = [], []
+    for yaw_deg in np.arange(0.0, 5.0, 0.5):
+        T = pose_matrix(0.0, 0.0, math.radians(yaw_deg))
+        inv = np.linalg.inv(T)
+        xz_rig = (np.c_[wall[:, 0], np.zeros(len(wall)), wall[:, 1], np.ones(len(wall))] @ inv.T)[:, [0, 2]]
+        cmd = decide([], map_xz=xz_rig, config=cfg, T_world_rig=T)
+        assert cmd.reason.kind == "avoid"
+        chosen.append(cmd.heading_rad - math.radians(yaw_deg))  # pose_matrix's yaw is positive to the right
+        free_goal.append(cmd.reason.distance_m)
+    assert np.ptp(chosen) < 1e-6
+    assert np.ptp(free_goal) < 1e-6  # the goal's own bearing is weighed, not its nearest fan heading

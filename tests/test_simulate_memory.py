@@ -59,3 +59,22 @@ def test_command_simulate_writes_the_json_as_rooms_finish(tmp_path):
     doc = json.loads(out.read_text())
     assert doc["partial"] is False and doc["rooms_done"] == 2 and len(doc["results"]["bacteria"]) == 2
     assert doc["summary"]["bacteria"]["rooms"] == 2
+
+
+def test_a_point_enters_the_map_once_a_later_frame_confirms_it():
+    T = robot_pose_matrix(0.0, 0.0, 0.0)
+    mem = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0, pending_s=0.3)
+    mem.add(np.array([[0.0, 0.32], [0.5, 1.5]]), 0.0, T_world_rig=T, view=VIEW)
+    assert mem.in_rig(T).shape == (0, 2)  # a single frame: both pending
+    mem.add(np.array([[0.52, 1.49]]), 0.1, T_world_rig=T, view=VIEW)  # the second seen again, 2 cm off
+    assert {tuple(np.round(p, 3)) for p in mem.xz} == {(0.5, 1.5), (0.52, 1.49)}  # it and its confirmation
+    # a point beside a remembered cell enters at once; the lone near one, not seen again, never does
+    mem.add(np.array([[0.55, 1.55]]), 0.2, T_world_rig=T, view=VIEW)
+    assert any(np.allclose(p, [0.55, 1.55]) for p in mem.xz)
+    mem.add(np.array([[0.01, 0.33]]), 0.5, T_world_rig=T, view=VIEW)  # 0.5 s after it: too late to confirm it
+    assert not any(p[1] < 1.0 for p in mem.xz)
+    # without pending_s every point enters at once (the default)
+    mem0 = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0)
+    mem0.add(np.array([[0.0, 0.32]]), 0.0, T_world_rig=T, view=VIEW)
+    assert mem0.xz.shape[0] == 1
+

@@ -23,8 +23,10 @@ The robot's **corridor** is the strip ``|lateral| <= robot_width_m / 2 + safety_
 along a heading. Obstacles (their points when given, else their box footprints) inside the
 height band that matters (between ``floor_tolerance_m`` above the floor and ``robot_height_m +
 overhead_margin_m``: a table top just above the robot blocks it too, as its thin legs may go
-unseen) become 2D points ``(x, z)``. For each candidate heading the free distance is how far
-along it the corridor is empty. The policy takes, among the headings free at least
+unseen) become 2D points ``(x, z)``. The candidate headings are a fan every
+``heading_step_deg`` round the circle (fixed in the world when the pose is known, so that a
+turn of a few degrees does not move them), straight ahead, and the goal's own bearing. For each
+the free distance is how far along it the corridor is empty. The policy takes, among the headings free at least
 ``admit_distance_m`` (or to the goal), the one that best trades the angle to the goal's bearing
 against falling short of ``lookahead_m``, with a little hysteresis; with none, it searches again
 with the narrower ``narrow_margin_m`` (a gap the robot still fits through), and with none still,
@@ -146,7 +148,8 @@ class PolicyConfig:
     Search over headings
     --------------------
     heading_step_deg : float
-        Spacing of the candidate headings (a full turn is searched).
+        Spacing of the candidate headings (a full turn is searched; with a pose the fan is
+        fixed in the world); straight ahead and the goal's bearing are candidates too.
     lookahead_m : float
         A heading is clear when its corridor is free this far (or to the goal).
     admit_distance_m : float
@@ -1100,6 +1103,25 @@ def decide(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=No
                       previous_heading_rad=previous_heading_rad, t_ns=t_ns)
 
 
+def _candidate_headings(cfg: PolicyConfig, T_world_rig, theta_goal: float) -> np.ndarray:
+    """The headings the policy weighs (rig frame, sorted, in ``[-pi, pi)``): a fan every
+    ``heading_step_deg`` round the circle, straight ahead, and the goal's own bearing.
+
+    With a pose the fan is fixed in the world, not to the rig, so that a turn of a few degrees
+    leaves every candidate's corridor, and its free distance, where it was. A fan fixed to the
+    rig moved with each turn, and the goal's nearest candidate could switch between blocked
+    and clear from one frame to the next: the robot turned back and forth on the spot
+    (rendered room 24 of the evaluation run, session 15: 3.5 s of it).
+    """
+    n = int(round(math.pi / math.radians(cfg.heading_step_deg)))
+    fan = np.arange(-n, n) * (math.pi / n)  # -pi .. pi (exclusive)
+    if T_world_rig is not None:
+        T = np.asarray(T_world_rig, dtype=np.float64)
+        fan = fan - math.atan2(-T[0, 2], T[2, 2])  # the rig's heading in the world, positive left
+    fan = _wrap(np.append(fan, (0.0, theta_goal)))
+    return np.unique(np.round(fan, 9))  # sorted; the goal or ahead on the fan counted once
+
+
 def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig=None,
                previous_heading_rad=None, t_ns=None, route=None) -> Command:
     """The policy on 2D points. ``route``: ``(bearing rad, note, distance m)`` of the planned
@@ -1133,15 +1155,11 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
         return _goal_reached(goal_dist, theta_goal, safety, t_ns)
 
     c = cfg.corridor_half_width_m
-    step = math.radians(cfg.heading_step_deg)
-    n = int(round(math.pi / step))
-    headings = np.arange(-n, n + 1) * (math.pi / n)
-    headings = headings[headings < math.pi - 1e-9]  # -pi .. pi (exclusive)
+    headings = _candidate_headings(cfg, T_world_rig, theta_goal)
     need = cfg.lookahead_m if goal_dist is None else min(cfg.lookahead_m, goal_dist + 0.05)
     if on_route:
-        # steering by a route: its next point's own bearing is a candidate, and a heading is
-        # fully clear when it is free to that point (the route goes on from there)
-        headings = np.sort(np.append(headings, theta_goal))
+        # steering by a route: a heading is fully clear when it is free to the route's next
+        # point (the route goes on from there)
         need = min(need, admit)
     cap = max(cfg.lookahead_m, cfg.slow_distance_m)
     free, lim = _free_distances(xz, headings, c, cap)

@@ -696,24 +696,56 @@ class ObstacleMemory:
     new point has come within ``confirm_m`` of (counted in whole cells along each axis) for
     ``view_timeout_s`` is dropped (what moved away is forgotten quickly); elsewhere, a cell lives
     ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered).
+
+    With ``pending_s`` > 0 a point enters the map only once it is confirmed: a point of a later
+    frame, within ``pending_s``, comes within ``confirm_m`` of it, or it lands within
+    ``confirm_m`` of a cell the map holds. Until then it is pending (not in :meth:`in_rig`). The
+    frame's own points still reach the policy directly; what a single frame shows alone (a
+    false match: a thin pole matched to an edge 600 px away, taken at 0.32 m) does not hold the
+    robot up for ``duration_s``.
     """
 
     occlusion_m = 0.15
     facing_deg = 60.0
 
     def __init__(self, *, cell_m: float = 0.05, duration_s: float = 6.0, view_timeout_s: float = 1.0,
-                 confirm_m: float = 0.12):
+                 confirm_m: float = 0.12, pending_s: float = 0.0):
         self.cell = float(cell_m)
         self.duration = float(duration_s)
         self.view_timeout = float(view_timeout_s)
         self.confirm = float(confirm_m)
+        self.pending = float(pending_s)
         self.xz = np.zeros((0, 2))
         self.t = np.zeros(0)
         self.seen_from = np.zeros((0, 2))  # unit direction (world x, z) from the robot, when last seen
+        self._pend_xz = np.zeros((0, 2))
+        self._pend_t = np.zeros(0)
+
+    def _near(self, keys: np.ndarray, of: np.ndarray) -> np.ndarray:
+        """Which ``keys`` have a cell of ``of`` within ``confirm_m`` (in whole cells along each axis)."""
+        if keys.size == 0 or of.size == 0:
+            return np.zeros(keys.size, bool)
+        r = max(0, int(math.ceil(self.confirm / self.cell)))
+        off = (np.arange(-r, r + 1)[:, None] * _KEY_MUL + np.arange(-r, r + 1)[None, :]).ravel()
+        return np.isin(keys[:, None] + off[None, :], of).any(axis=1)
+
+    def _confirmed(self, xz: np.ndarray, t_s: float) -> np.ndarray:
+        """The new points that enter the map now (with the pending ones they confirm); the others
+        wait, for ``pending_s``, for a later frame to confirm them."""
+        live = (float(t_s) - self._pend_t) <= self.pending
+        pend_x = self._pend_xz[live]
+        k_new, k_pend = self._keys(xz), self._keys(pend_x)
+        ok = self._near(k_new, k_pend) | self._near(k_new, self._keys(self.xz))
+        back = self._near(k_pend, k_new)  # pending points a new one confirms
+        self._pend_xz = np.vstack([xz[~ok], pend_x[~back]])
+        self._pend_t = np.concatenate([np.full(int((~ok).sum()), float(t_s)), self._pend_t[live][~back]])
+        return np.vstack([xz[ok], pend_x[back]])
 
     def add(self, xz_world: np.ndarray, t_s: float, *, T_world_rig=None, view=None) -> None:
         xz = np.asarray(xz_world, float).reshape(-1, 2)
         xz = xz[np.all(np.isfinite(xz), axis=1)]
+        if self.pending > 0:
+            xz = self._confirmed(xz, t_s)
         old_x, old_t, old_d = self.xz, self.t.copy(), self.seen_from
         new_d = np.zeros_like(xz)
         if T_world_rig is not None:
@@ -875,7 +907,8 @@ def _detect(det, left, right, t_ns: int, T_belief: np.ndarray, stream: bool = Tr
 def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "bacteria",
                   locator_config: LocatorConfig | None = None, policy_config: PolicyConfig | None = None,
                   max_steps: int = 600, dt_s: float = DT_S, goal_radius_m: float = 0.3,
-                  odometry_noise: float = 0.02, memory_s: float = 20.0, footprint: str = "circle",
+                  odometry_noise: float = 0.02, memory_s: float = 20.0, memory_confirm_s: float = 0.2,
+                  footprint: str = "circle",
                   mover_yield_m: float = 0.4, mover_ahead_s: float = 1.5, stream: bool = True,
                   shadow_m: float = 0.3,
                   video: str | os.PathLike | None = None, video_size_px: int = 640,
@@ -904,6 +937,11 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     memory_s : float
         How long located obstacle points stay in the robot's map out of view (in view, a
         point not seen again for a second is forgotten; see :class:`ObstacleMemory`).
+    memory_confirm_s : float
+        A located point enters the map only when a frame within this time confirms it
+        (``ObstacleMemory(pending_s=...)``; 0: at once). The default, 0.2 s, is three frames:
+        a false match seen once (a thin pole matched 600 px away, at 0.32 m) held the robot up
+        for 3 s in a dev room; every frame's own points still reach the policy.
     footprint : {'circle', 'rectangle'}
         The robot's footprint for collisions (the policy assumes a circle).
     mover_yield_m : float
@@ -948,7 +986,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     width = pcfg.robot_width_m
     det = _make_detector(engine, rig, lcfg)
     policy = MotionPolicy(pcfg)
-    memory = ObstacleMemory(duration_s=memory_s)
+    memory = ObstacleMemory(duration_s=memory_s, pending_s=memory_confirm_s)
     # what the memory may forget for not being seen again: seen by both cameras, from 1 m (nearer, the
     # views overlap too little and a surface may be too near to be matched) to 2.5 m
     view = (half_fov - math.radians(4.0), 1.0, 2.5, 0.5 * rig.baseline_m)
