@@ -753,11 +753,7 @@ class ObstacleMemory:
             new_d = rel / np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)[:, None]
         if old_x.shape[0] and xz.shape[0]:
             # refresh the old cells the new points confirm: those within ``confirm_m`` (in cells)
-            r = max(0, int(math.ceil(self.confirm / self.cell)))
-            k_new = np.unique(self._keys(xz))
-            near = (k_new[:, None] + (np.arange(-r, r + 1)[:, None] * _KEY_MUL
-                                      + np.arange(-r, r + 1)[None, :]).ravel()[None, :]).ravel()
-            old_t[np.isin(self._keys(old_x), near)] = float(t_s)
+            old_t[self._near(self._keys(old_x), np.unique(self._keys(xz)))] = float(t_s)
         age = float(t_s) - old_t
         keep = age < self.duration
         if view is not None and T_world_rig is not None and old_x.shape[0]:
