@@ -117,9 +117,11 @@ def warm_up() -> None:
 
 def warm_up_locator(rig, config=None) -> None:
     """Run a throw-away :class:`~quorumstereo.Locator` of ``rig`` and ``config`` over two made-up
-    colour frames (a textured plane 1.5 m ahead), so that its kernels are compiled, or loaded from numba's cache, before a stream starts.
+    colour frames (a textured plane 1.5 m ahead, the right image its copy shifted by that
+    disparity), so that its kernels are compiled, or loaded from numba's cache, before a
+    stream starts.
 
-    Cheap once they are (a few milliseconds); the stream's own locator is not touched.
+    About 20 ms once they are (800x600); the stream's own locator is not touched.
     """
     import cv2
 
