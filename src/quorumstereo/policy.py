@@ -1103,6 +1103,12 @@ def decide(obstacles: Sequence[Obstacle] = (), *, points=None, point_obstacle=No
                       previous_heading_rad=previous_heading_rad, t_ns=t_ns)
 
 
+def _rig_yaw(T_world_rig) -> float:
+    """Heading of the rig in the world (radians, positive left), from ``T_world_rig``."""
+    T = np.asarray(T_world_rig, dtype=np.float64)
+    return math.atan2(-T[0, 2], T[2, 2])
+
+
 def _candidate_headings(cfg: PolicyConfig, T_world_rig, theta_goal: float) -> np.ndarray:
     """The headings the policy weighs (rig frame, sorted, in ``[-pi, pi)``): a fan every
     ``heading_step_deg`` round the circle, straight ahead, and the goal's own bearing.
@@ -1116,8 +1122,7 @@ def _candidate_headings(cfg: PolicyConfig, T_world_rig, theta_goal: float) -> np
     n = int(round(math.pi / math.radians(cfg.heading_step_deg)))
     fan = np.arange(-n, n) * (math.pi / n)  # -pi .. pi (exclusive)
     if T_world_rig is not None:
-        T = np.asarray(T_world_rig, dtype=np.float64)
-        fan = fan - math.atan2(-T[0, 2], T[2, 2])  # the rig's heading in the world, positive left
+        fan = fan - _rig_yaw(T_world_rig)
     fan = _wrap(np.append(fan, (0.0, theta_goal)))
     return np.unique(np.round(fan, 9))  # sorted; the goal or ahead on the fan counted once
 
@@ -1470,8 +1475,7 @@ class MotionPolicy:
         yaw = None
         if T_world_rig is not None:
             T = np.asarray(T_world_rig, dtype=np.float64)
-            fwd = T[:3, 2]
-            yaw = math.atan2(-fwd[0], fwd[2])  # heading of the rig in the world, positive left
+            yaw = _rig_yaw(T)
             if self._prev_world is not None:
                 prev = float(_wrap(self._prev_world - yaw))
         elif self._prev_rig is not None:

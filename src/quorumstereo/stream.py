@@ -92,11 +92,10 @@ class StreamProcessor:
 
     def __init__(self, rig, *, rectifier=None, config=None, tracker_config=None, map_config=None,
                  points: bool = False, map_cells: int = 500):
+        from . import warmup
         from .config import LocatorConfig
         from .locator import Locator
         from .tracking import ObstacleTracker
-
-        from . import warmup
 
         self.rig = rig
         self.rectifier = rectifier
