@@ -294,3 +294,66 @@ def test_thin_parts_of_rooms_are_textured_at_their_own_scale(seed):
     poles = [o for i in range(12) for o in make_room(room_seed(0, i), index=i, rig=rig).scene.obstacles
              if isinstance(o, synth.Pole)]
     assert poles and all(o.texture.scale_m == pytest.approx(2 * math.pi * o.radius_m) for o in poles)
+
+
+def test_nearest_point_of_each_shape():
+    from quorumstereo.simulate import nearest_point
+
+    (box,) = obstacle_shapes(synth.Box(0.0, 2.0, (0.4, 0.5, 0.4)), 0, floor_y_m=FLOOR, height_m=0.6)
+    assert nearest_point(box, (0.0, 1.0)) == pytest.approx([0.0, 1.8])
+    assert nearest_point(box, (1.0, 1.0)) == pytest.approx([0.2, 1.8])  # a corner
+    assert nearest_point(box, (0.15, 1.95)) == pytest.approx([0.2, 1.95])  # inside: the nearest side
+    (cyl,) = obstacle_shapes(synth.Cylinder(1.0, 1.0, 0.3, 0.5), 0, floor_y_m=FLOOR, height_m=0.6)
+    assert nearest_point(cyl, (1.0, 0.0)) == pytest.approx([1.0, 0.7])
+    wall = wall_shapes(synth.Scene(walls=(synth.Wall.side(1.5),)))[0]
+    assert nearest_point(wall, (0.2, 0.7)) == pytest.approx([1.5, 0.7])
+
+
+def test_contact_record_tells_a_mapped_part_from_an_unmapped_one():
+    from types import SimpleNamespace
+
+    from quorumstereo.simulate import contact_record
+
+    (box,) = obstacle_shapes(synth.Box(0.3, 1.0, (0.4, 0.5, 0.4)), 3, floor_y_m=FLOOR, height_m=0.6)
+    bot = robot(-0.09, 1.0)  # the box's left face at x = 0.1: touching, 1 cm deep, on the robot's right
+    cmd = SimpleNamespace(linear_mps=0.2, angular_rps=-0.5, reason=SimpleNamespace(kind="clear"))
+    T = robot_pose_matrix(-0.09, 1.0, 0.0)
+    here = np.array([[0.19, 0.0], [0.19, 0.1]])  # the face beside the robot, rig frame
+    rec = contact_record(7, bot, [box], clearance(bot, box), box.label, T_true=T, T_belief=T,
+                         map_xz_in_rig=here, frame_xz_in_rig=np.zeros((0, 2)), command=cmd)
+    assert rec["step"] == 7 and rec["with"] == box.label and rec["clearance_m"] == pytest.approx(-0.01)
+    assert rec["touched_in_rig_m"] == pytest.approx([0.19, 0.0])
+    assert rec["bearing_deg"] == pytest.approx(-90.0)  # on its right
+    assert rec["map_gap_m"] == pytest.approx(0.0, abs=1e-12) and rec["frame_gap_m"] is None
+    assert rec["odometry_drift_m"] == pytest.approx(0.0) and rec["heading_drift_deg"] == pytest.approx(0.0)
+    assert rec["angular_rps"] == -0.5 and rec["reason"] == "clear"
+    # the map held only the box's far side: the touched part was not in it
+    rec = contact_record(7, bot, [box], -0.01, box.label, T_true=T, T_belief=T,
+                         map_xz_in_rig=np.array([[0.59, 0.1]]), frame_xz_in_rig=here, command=cmd)
+    assert rec["map_gap_m"] == pytest.approx(math.hypot(0.4, 0.1)) and rec["frame_gap_m"] == pytest.approx(0.0)
+    # a belief 0.1 m ahead of the truth and turned 5 degrees: drift reported, belief minus truth
+    Tb = robot_pose_matrix(-0.09, 1.1, math.radians(5.0))
+    rec = contact_record(7, bot, [box], -0.01, box.label, T_true=T, T_belief=Tb, map_xz_in_rig=here,
+                         frame_xz_in_rig=here, command=cmd)
+    assert rec["odometry_drift_m"] == pytest.approx(0.1) and rec["heading_drift_deg"] == pytest.approx(5.0)
+    json.dumps(rec, allow_nan=False)
+
+
+def test_every_contact_of_a_room_is_recorded():
+    # a cylinder comes from behind, faster than the robot, and yields only once 5 cm into it (a
+    # negative yield): the cameras look forward, so the touched part is in neither the map nor the frame
+    rig = StereoRig.seed().scaled(160, 120)
+    room = _hand_made_room(6, [synth.Cylinder(0.0, -0.5, 0.15, 0.8)])
+    room = replace(room, movers=(Mover(0, (0.0, -0.5), (0.0, 3.5), 0.8),))
+    res = simulate_room(room, rig=rig, engine="truth", max_steps=60, mover_yield_m=-0.05, mover_ahead_s=0.0)
+    assert res.collisions >= 1 and len(res.contacts) == res.collisions
+    first = res.contacts[0]
+    assert first["step"] == res.collision_steps[0] and first["with"] == res.collision_with[0]
+    assert abs(first["bearing_deg"]) > 150.0  # behind the robot
+    assert first["map_gap_m"] is None or first["map_gap_m"] > 0.3
+    assert first["frame_gap_m"] is None or first["frame_gap_m"] > 0.3
+    d = res.to_dict()
+    assert len(d["contacts"]) == res.collisions
+    s = summarize([d])
+    assert s["contacts_not_in_map"] >= 1
+    json.dumps(s, allow_nan=False)

@@ -55,7 +55,7 @@ import numpy as np
 from . import synth
 from .config import LocatorConfig
 from .obstacles import group_obstacles
-from .policy import Command, MotionPolicy, PolicyConfig
+from .policy import Command, MotionPolicy, PolicyConfig, _rig_yaw
 from .result import LocateResult
 from .rig import StereoRig, atomic_write_text
 
@@ -209,6 +209,68 @@ def min_clearance(robot: Shape, shapes: Sequence[Shape]) -> tuple[float, str]:
         if d < best:
             best, lab = d, s.label
     return best, lab
+
+
+def nearest_point(shape: Shape, p) -> np.ndarray:
+    """The point of ``shape``'s boundary nearest the point ``p`` ``(x, z)`` (world frame, m)."""
+    p = np.asarray(p, dtype=np.float64)
+    if shape.kind == "circle":
+        c = np.asarray(shape.centre, float)
+        d = p - c
+        n = float(np.hypot(*d))
+        return c + shape.radius * (d / n if n > 1e-12 else np.array([0.0, 1.0]))
+    if shape.kind == "halfplane":
+        c, nrm = np.asarray(shape.centre, float), np.asarray(shape.normal, float)
+        return p - float((p - c) @ nrm) * nrm
+    v = shape.verts()
+    best, out = math.inf, v[0]
+    for i in range(v.shape[0]):
+        a, b = v[i], v[(i + 1) % v.shape[0]]
+        ab = b - a
+        t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
+        q = a + t * ab
+        d = float(np.hypot(*(p - q)))
+        if d < best:
+            best, out = d, q
+    return np.asarray(out, dtype=np.float64)
+
+
+def contact_record(step: int, robot: Shape, shapes: Sequence[Shape], clearance_m: float, label: str, *,
+                   T_true: np.ndarray, T_belief: np.ndarray, map_xz_in_rig: np.ndarray,
+                   frame_xz_in_rig: np.ndarray, command) -> dict:
+    """What the robot knew when it touched an obstacle (a row of ``RoomResult.contacts``).
+
+    ``touched_in_rig_m``: the touched shape's point nearest the robot's centre, in the rig frame
+    of the TRUE pose (``(x, z)``: right, forward); ``bearing_deg`` its bearing (positive left).
+    ``map_gap_m``: from that point to the nearest point of the robot's map, the map taken in
+    the rig frame of the BELIEVED pose (where the policy thought the map lay around it);
+    ``frame_gap_m`` the same for the frame's own located points; ``None`` when there are none.
+    A gap of a few centimetres says the map held the touched part; a large one that it did not
+    (never located, or forgotten), whatever the odometry's drift (``odometry_drift_m``,
+    ``heading_drift_deg``: belief minus truth) did to it.
+    """
+    mine = [s for s in shapes if s.label == label] or list(shapes)
+    c = np.asarray(robot.centre, float)
+    touched_w = min((nearest_point(s, c) for s in mine), key=lambda q: float(np.hypot(*(q - c))))
+    T = np.asarray(T_true, float)
+    rel = np.array([touched_w[0], T[1, 3], touched_w[1]]) - T[:3, 3]
+    q = rel @ T[:3, :3]
+    touched = np.array([q[0], q[2]])
+
+    def gap(xz):
+        xz = np.asarray(xz, float).reshape(-1, 2)
+        return float(np.hypot(xz[:, 0] - touched[0], xz[:, 1] - touched[1]).min()) if xz.shape[0] else None
+
+    Tb = np.asarray(T_belief, float)
+    yaw_t, yaw_b = _rig_yaw(T), _rig_yaw(Tb)
+    return {"step": int(step), "with": label, "clearance_m": float(clearance_m),
+            "touched_in_rig_m": [float(touched[0]), float(touched[1])],
+            "bearing_deg": float(math.degrees(math.atan2(-touched[0], touched[1]))),
+            "map_gap_m": gap(map_xz_in_rig), "frame_gap_m": gap(frame_xz_in_rig),
+            "odometry_drift_m": float(np.hypot(Tb[0, 3] - T[0, 3], Tb[2, 3] - T[2, 3])),
+            "heading_drift_deg": float(math.degrees(math.atan2(math.sin(yaw_b - yaw_t), math.cos(yaw_b - yaw_t)))),
+            "linear_mps": float(command.linear_mps), "angular_rps": float(command.angular_rps),
+            "reason": command.reason.kind}
 
 
 def obstacle_shapes(obstacle, index: int, *, floor_y_m: float, height_m: float) -> list[Shape]:
@@ -832,7 +894,10 @@ class RoomResult:
     obstacle stood still to yield to the robot (summed over the movers): a robot and a mover
     waiting for each other show here. ``widest_path_m`` is how tight the room is: the widest
     disc that gets from start to goal between the static obstacles' true footprints
-    (:func:`widest_free_path_m`; the robot is ``robot_width_m`` wide).
+    (:func:`widest_free_path_m`; the robot is ``robot_width_m`` wide). ``contacts`` has one
+    dict per contact (:func:`contact_record`): where on the robot it touched, and how near the
+    robot's map and the frame's points came to the touched part, to tell an obstacle part never
+    located from a map moved by the odometry's drift.
     """
 
     index: int
@@ -863,6 +928,7 @@ class RoomResult:
     plan_ms_max: float = 0.0
     mover_wait_steps: int = 0
     widest_path_m: float | None = None
+    contacts: tuple = ()
 
     def to_dict(self) -> dict:
         from .result import _clean
@@ -999,6 +1065,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     length = 0.0
     collisions = 0
     coll_steps, coll_with = [], []
+    contacts: list[dict] = []
     in_contact = False
     min_clear, min_to = math.inf, ""
     t_perc, t_render = [], []
@@ -1108,6 +1175,10 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                     collisions += 1
                     coll_steps.append(step)
                     coll_with.append(c_lab)
+                    contacts.append(contact_record(step, new_robot, moved, c_new, c_lab,
+                                                   T_true=T_true, T_belief=T_bel,
+                                                   map_xz_in_rig=memory.in_rig(T_bel),
+                                                   frame_xz_in_rig=pts_b[:, [0, 2]], command=cmd))
                 in_contact = True
                 min_clear, min_to = min(min_clear, c_new), (c_lab if c_new < min_clear else min_to)
                 # the bump: the robot stays where it was (its odometry believes it moved)
@@ -1143,7 +1214,8 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         pose_drift_m=float(math.hypot(x - bx, z - bz)), collision_steps=tuple(coll_steps),
         collision_with=tuple(coll_with), believed_reached=bool(believed > 0 and not reached),
         plan_ms_max=float(max(plan_ms)) if plan_ms else 0.0, mover_wait_steps=int(mover_waits),
-        widest_path_m=widest_free_path_m(static_shapes, room.bounds, room.start[:2], room.goal_xz))
+        widest_path_m=widest_free_path_m(static_shapes, room.bounds, room.start[:2], room.goal_xz),
+        contacts=tuple(contacts))
 
 
 # ============================================================================ animation
@@ -1409,12 +1481,18 @@ def summarize(results: Sequence[dict], *, fps_target: float = 15.0) -> dict:
         "believed_reached_not_reached": int(sum(bool(r.get("believed_reached", False)) for r in results)),
         "plan_ms_max": float(max(r.get("plan_ms_max", 0.0) for r in results)),
         "reached_by_widest_path": _by_widest_path(results),
+        "contacts_not_in_map": int(sum(c.get("map_gap_m") is None or c["map_gap_m"] > CONTACT_MAPPED_M
+                                       for r in results for c in r.get("contacts", ()))),
         "targets": {"no_collision": coll_rooms == 0, "reached_90pct": reached >= 0.9 * n,
                     "perception_real_time_15fps": bool(np.median(pf) >= fps_target),
                     "whole_loop_real_time_15fps": bool(np.median(loop) >= fps_target)},
     }
     return out
 
+
+#: A contact whose touched point had no point of the robot's map within this distance (m) was
+#: with a part of an obstacle the map did not hold (``summarize``'s ``contacts_not_in_map``).
+CONTACT_MAPPED_M = 0.1
 
 #: Bins of :func:`summarize`'s goals by how tight the rooms are (widest free path, m).
 WIDEST_PATH_BINS = (0.0, 0.6, 0.8, 1.0, math.inf)
@@ -1559,4 +1637,7 @@ def command_simulate(*, rooms: int = 50, seed: int = 0, moving: int = 2, video: 
             if s.get("reached_by_widest_path"):
                 print("  goals by the room's widest free path (m): " + ", ".join(
                     f"{k}: {v[0]}/{v[1]}" for k, v in s["reached_by_widest_path"].items()))
+            if s["collisions"]:
+                print(f"  contacts with a part the robot's map did not hold (no point within "
+                      f"{CONTACT_MAPPED_M:g} m): {s['contacts_not_in_map']} of {s['collisions']}")
     return 0
