@@ -55,7 +55,7 @@ import numpy as np
 from . import synth
 from .config import LocatorConfig
 from .obstacles import group_obstacles
-from .policy import Command, MotionPolicy, PolicyConfig, _rig_yaw
+from .policy import Command, MotionPolicy, PolicyConfig, _rig_yaw, _wrap
 from .result import LocateResult
 from .rig import StereoRig, atomic_write_text
 
@@ -119,10 +119,15 @@ def robot_footprint(x: float, z: float, yaw: float, *, width_m: float, length_m:
     raise ValueError(f"shape must be one of circle, rectangle; got {shape!r}")
 
 
-def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+def _seg_nearest(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """The point of the segment ``a``-``b`` nearest ``p``."""
     ab = b - a
     t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
-    return float(np.linalg.norm(p - (a + t * ab)))
+    return a + t * ab
+
+
+def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    return float(np.linalg.norm(p - _seg_nearest(p, a, b)))
 
 
 def _point_polygon(p: np.ndarray, v: np.ndarray) -> float:
@@ -223,16 +228,8 @@ def nearest_point(shape: Shape, p) -> np.ndarray:
         c, nrm = np.asarray(shape.centre, float), np.asarray(shape.normal, float)
         return p - float((p - c) @ nrm) * nrm
     v = shape.verts()
-    best, out = math.inf, v[0]
-    for i in range(v.shape[0]):
-        a, b = v[i], v[(i + 1) % v.shape[0]]
-        ab = b - a
-        t = float(np.clip(np.dot(p - a, ab) / max(float(np.dot(ab, ab)), 1e-300), 0.0, 1.0))
-        q = a + t * ab
-        d = float(np.hypot(*(p - q)))
-        if d < best:
-            best, out = d, q
-    return np.asarray(out, dtype=np.float64)
+    edges = [_seg_nearest(p, v[i], v[(i + 1) % v.shape[0]]) for i in range(v.shape[0])]
+    return min(edges, key=lambda q: float(np.hypot(*(p - q))))
 
 
 def contact_record(step: int, robot: Shape, shapes: Sequence[Shape], clearance_m: float, label: str, *,
@@ -249,13 +246,11 @@ def contact_record(step: int, robot: Shape, shapes: Sequence[Shape], clearance_m
     (never located, or forgotten), whatever the odometry's drift (``odometry_drift_m``,
     ``heading_drift_deg``: belief minus truth) did to it.
     """
-    mine = [s for s in shapes if s.label == label] or list(shapes)
     c = np.asarray(robot.centre, float)
-    touched_w = min((nearest_point(s, c) for s in mine), key=lambda q: float(np.hypot(*(q - c))))
+    touched_w = min((nearest_point(s, c) for s in shapes if s.label == label),
+                    key=lambda q: float(np.hypot(*(q - c))))
     T = np.asarray(T_true, float)
-    rel = np.array([touched_w[0], T[1, 3], touched_w[1]]) - T[:3, 3]
-    q = rel @ T[:3, :3]
-    touched = np.array([q[0], q[2]])
+    touched = ObstacleMemory._to_rig(touched_w[None, :], T)[0]
 
     def gap(xz):
         xz = np.asarray(xz, float).reshape(-1, 2)
@@ -268,7 +263,7 @@ def contact_record(step: int, robot: Shape, shapes: Sequence[Shape], clearance_m
             "bearing_deg": float(math.degrees(math.atan2(-touched[0], touched[1]))),
             "map_gap_m": gap(map_xz_in_rig), "frame_gap_m": gap(frame_xz_in_rig),
             "odometry_drift_m": float(np.hypot(Tb[0, 3] - T[0, 3], Tb[2, 3] - T[2, 3])),
-            "heading_drift_deg": float(math.degrees(math.atan2(math.sin(yaw_b - yaw_t), math.cos(yaw_b - yaw_t)))),
+            "heading_drift_deg": float(math.degrees(_wrap(yaw_b - yaw_t))),
             "linear_mps": float(command.linear_mps), "angular_rps": float(command.angular_rps),
             "reason": command.reason.kind}
 
