@@ -78,3 +78,22 @@ def test_a_point_enters_the_map_once_a_later_frame_confirms_it():
     mem0.add(np.array([[0.0, 0.32]]), 0.0, T_world_rig=T, view=VIEW)
     assert mem0.xz.shape[0] == 1
 
+
+
+def test_cells_near_the_robot_are_not_forgotten_for_their_age():
+    T = robot_pose_matrix(0.0, 0.0, 0.0)
+    beside, far_aside = [0.6, 0.0], [1.5, 0.0]  # right of the robot: out of view
+    for keep_near in (0.0, 1.0):
+        mem = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0, keep_near_m=keep_near)
+        mem.add(np.array([beside, far_aside]), 0.0, T_world_rig=T, view=VIEW)
+        mem.add(np.zeros((0, 2)), 30.0, T_world_rig=T, view=VIEW)  # it stood there for 30 s
+        kept = [tuple(np.round(p, 3)) for p in mem.xz]
+        assert kept == ([(0.6, 0.0)] if keep_near else [])
+    # once the robot has moved away, the old cell's age counts again
+    mem.add(np.zeros((0, 2)), 31.0, T_world_rig=robot_pose_matrix(0.0, -1.0, 0.0), view=VIEW)
+    assert mem.xz.shape[0] == 0
+    # in view and not seen again it still goes (what moved away), near or not
+    mem = ObstacleMemory(duration_s=6.0, view_timeout_s=1.0, keep_near_m=3.0)
+    mem.add(np.array([[0.0, 1.5]]), 0.0, T_world_rig=T, view=VIEW)
+    mem.add(np.zeros((0, 2)), 1.5, T_world_rig=T, view=VIEW)
+    assert mem.xz.shape[0] == 0

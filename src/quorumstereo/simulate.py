@@ -752,7 +752,10 @@ class ObstacleMemory:
     direction it was seen from (a face seen from behind is not expected to be seen), that no
     new point has come within ``confirm_m`` of (counted in whole cells along each axis) for
     ``view_timeout_s`` is dropped (what moved away is forgotten quickly); elsewhere, a cell lives
-    ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered).
+    ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered), and
+    for as long as it lies within ``keep_near_m`` of the robot: the cameras cannot see what is
+    beside the robot, so not seeing it again says nothing (evaluation rooms 4 and 20, session 17:
+    a robot that had worked for 20 s beside a cylinder forgot it, turned and drove into it).
 
     With ``pending_s`` > 0 a point enters the map only once it is confirmed: a point of a later
     frame, within ``pending_s``, comes within ``confirm_m`` of it, or it lands within
@@ -766,9 +769,10 @@ class ObstacleMemory:
     facing_deg = 60.0
 
     def __init__(self, *, cell_m: float = 0.05, duration_s: float = 6.0, view_timeout_s: float = 1.0,
-                 confirm_m: float = 0.12, pending_s: float = 0.0):
+                 confirm_m: float = 0.12, pending_s: float = 0.0, keep_near_m: float = 0.0):
         self.cell = float(cell_m)
         self.duration = float(duration_s)
+        self.keep_near = float(keep_near_m)
         self.view_timeout = float(view_timeout_s)
         self.confirm = float(confirm_m)
         self.pending = float(pending_s)
@@ -813,6 +817,9 @@ class ObstacleMemory:
             old_t[self._near(self._keys(old_x), np.unique(self._keys(xz)))] = float(t_s)
         age = float(t_s) - old_t
         keep = age < self.duration
+        if self.keep_near > 0 and T_world_rig is not None and old_x.shape[0]:
+            pos = np.asarray(T_world_rig, float)[[0, 2], 3]
+            keep |= np.hypot(old_x[:, 0] - pos[0], old_x[:, 1] - pos[1]) < self.keep_near
         if view is not None and T_world_rig is not None and old_x.shape[0]:
             q = self._to_rig(old_x, T_world_rig)
             half, near, far = view[:3]
@@ -965,6 +972,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
                   locator_config: LocatorConfig | None = None, policy_config: PolicyConfig | None = None,
                   max_steps: int = 600, dt_s: float = DT_S, goal_radius_m: float = 0.3,
                   odometry_noise: float = 0.02, memory_s: float = 20.0, memory_confirm_s: float = 0.2,
+                  memory_keep_near_m: float = 1.0,
                   footprint: str = "circle",
                   mover_yield_m: float = 0.4, mover_ahead_s: float = 1.5, stream: bool = True,
                   shadow_m: float = 0.3,
@@ -999,6 +1007,9 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
         (``ObstacleMemory(pending_s=...)``; 0: at once). The default, 0.2 s, is three frames:
         a false match seen once (a thin pole matched 600 px away, at 0.32 m) held the robot up
         for 3 s in a dev room; every frame's own points still reach the policy.
+    memory_keep_near_m : float
+        A mapped point this near the robot is not forgotten for its age (``ObstacleMemory(keep_near_m=...)``;
+        0: off): beside the robot the cameras cannot see it again.
     footprint : {'circle', 'rectangle'}
         The robot's footprint for collisions (the policy assumes a circle).
     mover_yield_m : float
@@ -1043,7 +1054,7 @@ def simulate_room(room: Room, *, rig: StereoRig | None = None, engine: str = "ba
     width = pcfg.robot_width_m
     det = _make_detector(engine, rig, lcfg)
     policy = MotionPolicy(pcfg)
-    memory = ObstacleMemory(duration_s=memory_s, pending_s=memory_confirm_s)
+    memory = ObstacleMemory(duration_s=memory_s, pending_s=memory_confirm_s, keep_near_m=memory_keep_near_m)
     # what the memory may forget for not being seen again: seen by both cameras, from 1 m (nearer, the
     # views overlap too little and a surface may be too near to be matched) to 2.5 m
     view = (half_fov - math.radians(4.0), 1.0, 2.5, 0.5 * rig.baseline_m)
