@@ -79,7 +79,6 @@ def test_a_point_enters_the_map_once_a_later_frame_confirms_it():
     assert mem0.xz.shape[0] == 1
 
 
-
 def test_cells_near_the_robot_are_not_forgotten_for_their_age():
     T = robot_pose_matrix(0.0, 0.0, 0.0)
     beside, far_aside = [0.6, 0.0], [1.5, 0.0]  # right of the robot: out of view

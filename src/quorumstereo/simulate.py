@@ -754,8 +754,8 @@ class ObstacleMemory:
     ``view_timeout_s`` is dropped (what moved away is forgotten quickly); elsewhere, a cell lives
     ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered), and
     for as long as it lies within ``keep_near_m`` of the robot: the cameras cannot see what is
-    beside the robot, so not seeing it again says nothing (evaluation rooms 4 and 20, session 17:
-    a robot that had worked for 20 s beside a cylinder forgot it, turned and drove into it).
+    beside the robot, so not seeing it again says nothing (evaluation rooms 4 and 20, followed in
+    session 18: a robot that had worked for 20 s beside a cylinder forgot it, turned and drove into it).
 
     With ``pending_s`` > 0 a point enters the map only once it is confirmed: a point of a later
     frame, within ``pending_s``, comes within ``confirm_m`` of it, or it lands within
@@ -817,9 +817,11 @@ class ObstacleMemory:
             old_t[self._near(self._keys(old_x), np.unique(self._keys(xz)))] = float(t_s)
         age = float(t_s) - old_t
         keep = age < self.duration
-        if self.keep_near > 0 and T_world_rig is not None and old_x.shape[0]:
-            pos = np.asarray(T_world_rig, float)[[0, 2], 3]
-            keep |= np.hypot(old_x[:, 0] - pos[0], old_x[:, 1] - pos[1]) < self.keep_near
+        if T_world_rig is not None and old_x.shape[0]:
+            rel_old = old_x - np.asarray(T_world_rig, float)[[0, 2], 3]  # from the robot (world x, z)
+            dist_old = np.hypot(rel_old[:, 0], rel_old[:, 1])
+            if self.keep_near > 0:
+                keep |= dist_old < self.keep_near
         if view is not None and T_world_rig is not None and old_x.shape[0]:
             q = self._to_rig(old_x, T_world_rig)
             half, near, far = view[:3]
@@ -830,8 +832,7 @@ class ObstacleMemory:
             if in_view.any() and xz.shape[0]:
                 in_view &= ~self._hidden(q, rng, self._to_rig(xz, T_world_rig))
             if in_view.any():  # faces seen from behind are not expected to be seen
-                rel = old_x - np.asarray(T_world_rig, float)[[0, 2], 3]
-                now = rel / np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)[:, None]
+                now = rel_old / np.maximum(dist_old, 1e-9)[:, None]
                 facing = np.sum(now * old_d, axis=1) >= math.cos(math.radians(self.facing_deg))
                 in_view &= facing | ~np.any(old_d != 0, axis=1)
             keep &= ~(in_view & (age > self.view_timeout))
