@@ -253,17 +253,21 @@ def test_plain_box_is_found_along_its_crease(rig):
     scene = box_scene(rig, box_z_m=1.2, box_x_m=0.1, box_size_m=(0.4, 0.5, 0.4), wall_z_m=4.0, texture=plain)
     scene = dataclasses.replace(scene, obstacles=(dataclasses.replace(scene.obstacles[0], yaw_deg=30.0),))
     pair = render_pair(scene, rig, preset="day", seed=0)
-    res = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0)
+    # faint surfaces off: on this scene bacteria sensing the plain faces beside the crease on
+    # the top level took from the crease's recruits (box points in seeds 0-2: 10, 14, 5 without,
+    # 4, 6, 3 with them, none wrong either way)
+    res = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, faint_texture_min=0.0)
     rel, label = _depth_errors(res, pair)
     on_box = label == 3
     assert on_box.sum() >= 10 and np.all(rel[on_box] <= 0.05)
     near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
     assert near and abs(near[0].nearest_distance - 1.2) / 1.2 <= 0.1
     # by default every receptor must match on its own: the crease's points are rejected
-    strict = qs.locate(pair.left, pair.right, rig, seed=0)
+    strict = qs.locate(pair.left, pair.right, rig, seed=0, faint_texture_min=0.0)
     assert np.sum(_depth_errors(strict, pair)[1] == 3) < 3
     # without recruitment along the crease, fewer points gather there
-    lone = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, edge_recruitment=False)
+    lone = qs.locate(pair.left, pair.right, rig, seed=0, flat_receptor_std=3.0, edge_recruitment=False,
+                     faint_texture_min=0.0)
     assert np.sum(_depth_errors(lone, pair)[1] == 3) < on_box.sum()
 
 
@@ -368,22 +372,63 @@ def test_base_level_is_the_finest_textured_level(rig):
     pyr = tuple(build_pyramid(grey, 3))
     cfg = LocatorConfig(base_levels=2)
     p = _engine_params(rig, cfg, search_volume(rig, cfg))
-    assert p.base_max == 2
+    assert p.base_max == 2 and p.levels == 3 and p.faint_min == cfg.faint_texture_min > 0
     rng = np.random.default_rng(0)
     levels_seen = set()
     for u, v in rng.uniform((20, 20), (rig.width - 21, rig.height - 21), size=(400, 2)):
         g = [sobel_texture(pyr[k], int(round((u + 0.5) / 2**k - 0.5)), int(round((v + 0.5) / 2**k - 0.5)))
-             for k in range(3)]
+             for k in range(4)]
         want = next((k for k in range(3) if g[k] >= cfg.texture_min), None)
         lev, tex = _base_level(pyr, u, v, p)
-        if want is None:
-            assert (lev, tex) == (0, pytest.approx(g[0]))
-        else:
+        if want is not None:
             assert (lev, tex) == (want, pytest.approx(g[want]))
+        elif cfg.faint_texture_min <= g[3] < cfg.texture_min:
+            # faint: the top level, its texture in units of the gate
+            assert (lev, tex) == (3, pytest.approx(g[3] * cfg.texture_min / cfg.faint_texture_min))
+        else:
+            assert (lev, tex) == (0, pytest.approx(g[0]))
         levels_seen.add(lev)
-    assert levels_seen == {0, 1, 2}
+    assert levels_seen == {0, 1, 2, 3}
+    p_off = p._replace(faint_min=0.0)
+    assert all(_base_level(pyr, u, v, p_off)[0] < 3 for u, v in rng.uniform(20, 500, size=(200, 2)))
     p0 = p._replace(base_max=0)
     assert all(_base_level(pyr, u, v, p0)[0] == 0 for u, v in rng.uniform(20, 500, size=(50, 2)))
+
+
+@pytest.mark.parametrize("box_z_m, preset", [(0.8, "day"), (1.2, "night")])
+def test_faint_box_is_found_on_the_top_level(rig, box_z_m, preset):
+    # a box of very low contrast noise ("weak"): on levels 0-2 its Sobel texture is the sensor
+    # noise's, below the gate; on the top level (8x8 means) the texture stands out, and faint
+    # sensing finds the box there, its disparity refined a level below
+    weak = Texture(kind="weak", scale_m=0.6, color_bgr=(0.45, 0.5, 0.55), seed=3)
+    scene = box_scene(rig, box_z_m=box_z_m, box_size_m=(0.5, 0.6, 0.4), wall_z_m=3.5, texture=weak)
+    pair = render_pair(scene, rig, preset=preset, seed=1)
+    for seed in range(3):
+        res = qs.locate(pair.left, pair.right, rig, seed=seed)
+        rel, label = _depth_errors(res, pair)
+        on_box = label == 3
+        assert on_box.sum() >= 15 and np.all(rel[on_box] <= 0.05), f"seed {seed}"
+        near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
+        assert near and abs(near[0].nearest_distance - box_z_m) / box_z_m <= 0.03, f"seed {seed}"
+        # without it the box is all but invisible
+        off = qs.locate(pair.left, pair.right, rig, seed=seed, faint_texture_min=0.0)
+        assert np.sum(_depth_errors(off, pair)[1] == 3) < 3, f"seed {seed}"
+
+
+def test_faint_sensing_needs_a_top_level_of_8x8_means(rig):
+    # with 2 levels (Middlebury's span) no base level is the top one: faint sensing stays off
+    from quorumstereo.colony import _faint_on
+    from quorumstereo.locator import _engine_params, search_volume
+
+    for levels, on in ((3, True), (2, False), (1, False)):
+        cfg = LocatorConfig(levels=levels)
+        assert _faint_on(_engine_params(rig, cfg, search_volume(rig, cfg))) is on
+    cfg = LocatorConfig(faint_texture_min=0.0)
+    assert not _faint_on(_engine_params(rig, cfg, search_volume(rig, cfg)))
+    with pytest.raises(ValueError, match="faint_texture_min"):
+        LocatorConfig(faint_texture_min=-1.0)
+    with pytest.raises(ValueError, match="faint_similarity"):
+        LocatorConfig(faint_similarity=1.5)
 
 
 def test_coarse_texture_is_matched_on_a_coarser_level(rig, box12):

@@ -85,7 +85,15 @@ EngineParams = namedtuple("EngineParams", [
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local", "track_near",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
     "p_entry", "entry_strip", "receptor_half_u", "base_max", "side_probes", "side_similarity",
+    "faint_min", "faint_similarity",
 ])
+
+#: Faint surfaces (``faint_min``) are sensed only when the top level is this coarse: its
+#: pixels average 8x8 of the image, enough to lift a faint texture out of the noise. On
+#: Middlebury (2 levels) the top level's 4x4 means were not: with faint surfaces sensed there,
+#: acc5 fell from 0.974 to 0.969 in the mean and from 0.942 to 0.924 on the worst scene, bad2
+#: rose from 0.038 to 0.048 (session 19, ``quorumstereo bench``).
+FAINT_LEVEL = 3
 
 # Indices into the stats vector.
 ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, ST_SEEDED, ST_TRACKED, ST_SIDE = range(10)
@@ -155,6 +163,20 @@ def _weight(g, g0):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _faint_on(p):
+    """Whether faint surfaces are sensed on the top level: ``faint_min`` set, and the top
+    level :data:`FAINT_LEVEL` (coarser than any base level)."""
+    return p.faint_min > 0.0 and p.levels >= FAINT_LEVEL and p.levels > p.base_max
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _faint_texture(g_top, p):
+    """A top-level Sobel texture in the units of the gate: ``faint_min`` there counts as
+    ``texture_min`` (for the gate and the Sobel weight of equation 4)."""
+    return g_top * (p.texture_min / p.faint_min)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _base_level(P, u, v, p):
     """``(level, texture)``: the finest pyramid level, up to ``p.base_max``, whose Sobel texture
     at full-resolution pixel ``(u, v)`` of the left pyramid ``P`` passes the gate, and that
@@ -164,6 +186,8 @@ def _base_level(P, u, v, p):
     cameras, where one texture blob covers tens of pixels; a weakly textured one, whose
     detail drowns in the sensor noise) shows little gradient at full resolution but a clear
     one a level or two coarser: a bacterium there senses, climbs and is tested on that level.
+    Where no level up to ``base_max`` passes and faint surfaces are on (:func:`_faint_on`),
+    the top level decides, with its own gate ``faint_min``; the level is then ``p.levels``.
     """
     g0 = _sobel_texture(P[0], int(round(u)), int(round(v)))
     if g0 >= p.texture_min or p.base_max <= 0:
@@ -173,6 +197,13 @@ def _base_level(P, u, v, p):
         g = _sobel_texture(P[lev], int(round(_to_level(u, s))), int(round(_to_level(v, s))))
         if g >= p.texture_min:
             return lev, g
+    if _faint_on(p):
+        # a faint texture (its detail at the noise's level on every finer level): the top level
+        # averages the noise away; its texture there, in units of the gate (:func:`_faint_texture`)
+        s = 1 << p.levels
+        g = _sobel_texture(P[p.levels], int(round(_to_level(u, s))), int(round(_to_level(v, s))))
+        if p.faint_min <= g < p.texture_min:
+            return p.levels, _faint_texture(g, p)
     return 0, g0
 
 
@@ -227,14 +258,17 @@ def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
 
 
 @njit(cache=True, nogil=True, inline="always")
-def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats):
+def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats, r=-1):
     """Chemotaxis along the ray at level ``lev``: a short scan of ``+-refine_r`` around ``d0``.
 
     Climbs on when the best lies at the border of the scan (at most twice). Returns
     ``(d0_new, similarity, converged)``, ``d0_new`` in full-resolution pixels, sub-pixel.
+    ``r``: the window's radius (default: ``r_fine`` at full resolution, else the larger of
+    ``r_coarse`` and ``r_fine`` scaled to the level).
     """
     s = 1 << lev
-    r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
+    if r < 0:
+        r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
     uk = int(round(_to_level(u0, s)))
     vk = int(round(_to_level(v0, s)))
     dvk = int(round(p.dv / s))
@@ -331,6 +365,9 @@ def _confidence(Lp, Rp, u0, v0, d0, s1, p, b=0):
     vk = int(round(_to_level(v0, s)))
     gl = _sobel_texture(Lp[b], int(round(_to_level(u0, s))), vk)
     gr = _sobel_texture(Rp[b], int(round(_to_level(u0 - d0, s))), vk + int(round(p.dv / s)))
+    if b == p.levels and _faint_on(p):  # a faint surface's base level: the top one
+        gl = _faint_texture(gl, p)
+        gr = _faint_texture(gr, p)
     return max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale)), gl
 
 
@@ -365,7 +402,16 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     conf, gl = _confidence(Lp, Rp, u0, v0, d0, s1, p, b)
     if s1 < p.min_similarity or gl < p.texture_min:
         return False, conf
-    if b > 0:
+    if b == p.levels and _faint_on(p):
+        # a faint surface: the full-resolution window sees mostly noise; the window one level
+        # finer than the top one must still match at this disparity (a top-level window beside
+        # a silhouette, matched at the nearer surface's disparity by it, mostly does not)
+        sf = 1 << (b - 1)
+        _, s0 = _peak_near(Lp, Rp, b - 1, False, int(round(_to_level(u0, sf))), int(round(_to_level(v0, sf))),
+                           int(round(p.dv / sf)), int(round(d0 / sf)), 1, p.r_coarse, p, scratch, acc, stats)
+        if s0 < p.faint_similarity:
+            return False, conf
+    elif b > 0:
         # the full-resolution window, faint as its texture is, must match at this disparity too:
         # one beside a silhouette on a flat or faint surface matched at the nearer surface's
         # disparity by the silhouette in its coarse window does not
@@ -384,7 +430,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     urk = int(round(uk - dk))
     tol = (p.lr_tol + 0.5) / sc
     W = Lp[0].shape[1]
-    lu = min(p.levels - 1, 2)  # never finer than ``b`` (``base_max`` is capped by it)
+    lu = max(min(p.levels - 1, 2), b)  # never finer than ``b``
     if p.p_entry > 0.0:
         # a stream: next to a side border the coarse windows of the left or right pixel do not
         # fit in the image (an obstacle that has just entered); those tests go down a level
@@ -1351,6 +1397,13 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                 conv = conv and c
                 if not conv or s1 < p.settle:
                     break  # lost its match on the way down: no need to go on
+        if b == p.levels and conv and _faint_on(p):
+            # a faint surface is tested on the top level; its disparity comes from the level
+            # below, with the full-resolution window's size there (a wider view of the faint
+            # texture than the coarse window), unless the match is lost on the way
+            d2, s2, c2 = _climb(Lp, Rp, b - 1, bu[i], bv[i], d, p, scratch, acc, stats, p.r_fine)
+            if c2 and s2 >= p.faint_similarity and abs(d2 - d) <= (1 << b):
+                d = d2
         bd[i] = d
         bsim[i] = s1
         ok = conv and work[i, 6] - 0.5 <= d <= work[i, 7] + 0.5

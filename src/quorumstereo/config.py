@@ -54,6 +54,19 @@ class LocatorConfig:
         beyond its window and match as well as a point must. 0: full resolution only. Three
         sets of 60 rendered dev scenes (seeds 97-99): boxes found 189 -> 198 of 291, acc5
         0.991 -> 0.993, bad2 0.010 -> 0.009, phantoms 7 -> 5, 7% fewer window evaluations.
+    faint_texture_min : float
+        Texture gate on the top pyramid level for a faint surface: one whose texture passes
+        ``texture_min`` on no level up to ``base_levels`` (a weakly textured box, whose detail
+        is at the level of the sensor noise on the finer levels, which the top level averages
+        away). Where its top-level Sobel texture reaches this, a bacterium there is sensed,
+        tested (uniqueness, left-right, receptors) and weighted on the top level, its
+        texture counted in units of the gate (``faint_texture_min`` there weighs as
+        ``texture_min``), and its disparity refined on the level below. Only when the top
+        level is coarser than ``base_levels`` (the paper's rig: 3 levels). 0: off.
+    faint_similarity : float
+        A faint surface's window one level finer than the top must match at its disparity
+        at least this well (the full-resolution window sees mostly noise there), and its
+        refined disparity is kept only if it does.
 
     Colony
     ------
@@ -220,6 +233,8 @@ class LocatorConfig:
     texture_min: float = 24.0
     texture_scale: float = 40.0
     base_levels: int = 2
+    faint_texture_min: float = 3.0
+    faint_similarity: float = 0.6
     levels: int | None = None
     iterations: int = 4
     stream_iterations: int | None = 2
@@ -291,7 +306,7 @@ class LocatorConfig:
         _int_in("min_obstacle_points", self.min_obstacle_points, 1, 100_000)
         for name in ("volume_width_m", "volume_height_m", "quorum_radius_m", "link_radius_m", "texture_scale"):
             _positive(name, getattr(self, name))
-        for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "lr_tolerance_px", "quorum_bonus",
+        for name in ("floor_margin_m", "floor_tolerance_m", "texture_min", "faint_texture_min", "lr_tolerance_px", "quorum_bonus",
                      "barren_repulsion", "receptor_tolerance_px", "track_tolerance_px",
                      "track_local_px", "tracked_neighbour_px", "flat_receptor_std"):
             _non_negative(name, getattr(self, name))
@@ -304,7 +319,7 @@ class LocatorConfig:
             v = self.floor_skip_similarity
             if isinstance(v, bool) or not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):
                 raise ValueError(f"floor_skip_similarity must be None or in [-1, 1]; got {v!r}")
-        for name in ("min_similarity", "settle_fitness", "side_similarity"):
+        for name in ("min_similarity", "settle_fitness", "side_similarity", "faint_similarity"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and -1.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be in [-1, 1]; got {v!r}")

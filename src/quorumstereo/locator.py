@@ -106,7 +106,9 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         receptor_half_u=3,
         base_max=int(min(config.base_levels, max(min(levels - 1, 2), 0))) if config.engine == "bacteria" else 0,
         side_probes=int(config.side_probes) if config.engine == "bacteria" else 0,
-        side_similarity=float(config.side_similarity))
+        side_similarity=float(config.side_similarity),
+        faint_min=float(config.faint_texture_min) if config.engine == "bacteria" else 0.0,
+        faint_similarity=float(config.faint_similarity))
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,
