@@ -58,11 +58,14 @@ class LocatorConfig:
         Texture gate on the top pyramid level for a faint surface: one whose texture passes
         ``texture_min`` on no level up to ``base_levels`` (a weakly textured box, whose detail
         is at the level of the sensor noise on the finer levels, which the top level averages
-        away). Where its top-level Sobel texture reaches this, a bacterium there is sensed,
+        away). Where its top-level Sobel texture reaches this (and stays below ``texture_min``:
+        more is an edge nearby that the finer levels do not see), a bacterium there is sensed,
         tested (uniqueness, left-right, receptors) and weighted on the top level, its
         texture counted in units of the gate (``faint_texture_min`` there weighs as
-        ``texture_min``), and its disparity refined on the level below. Only when the top
-        level is coarser than ``base_levels`` (the paper's rig: 3 levels). 0: off.
+        ``texture_min``), and its disparity refined on the level below. Only with 3 pyramid
+        levels (the paper's rig; Middlebury has 2). 0: off. Three sets of 60 rendered dev
+        scenes (seeds 97-99): boxes found 191 -> 209 of 291, weakly textured 3 -> 19 of 32,
+        phantoms 7 -> 3, bad2 0.009-0.014 -> 0.012-0.025.
     faint_similarity : float
         A faint surface's window one level finer than the top must match at its disparity
         at least this well (the full-resolution window sees mostly noise there), and its
