@@ -416,7 +416,8 @@ def test_faint_box_is_found_on_the_top_level(rig, box_z_m, preset):
 
 
 def test_faint_sensing_needs_a_top_level_of_8x8_means(rig):
-    # with 2 levels (Middlebury's span) no base level is the top one: faint sensing stays off
+    # faint sensing needs a top level of 8x8 means (3 levels); with 2 (Middlebury's span) or
+    # fewer it stays off, and faint_texture_min=0 turns it off
     from quorumstereo.colony import _faint_on
     from quorumstereo.locator import _engine_params, search_volume
 

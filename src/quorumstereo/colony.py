@@ -170,6 +170,12 @@ def _faint_on(p):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _is_faint(b, p):
+    """Whether base level ``b`` is a faint surface's (the top level, :func:`_base_level`)."""
+    return b == p.levels and _faint_on(p)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _faint_texture(g_top, p):
     """A top-level Sobel texture in the units of the gate: ``faint_min`` there counts as
     ``texture_min`` (for the gate and the Sobel weight of equation 4)."""
@@ -365,7 +371,7 @@ def _confidence(Lp, Rp, u0, v0, d0, s1, p, b=0):
     vk = int(round(_to_level(v0, s)))
     gl = _sobel_texture(Lp[b], int(round(_to_level(u0, s))), vk)
     gr = _sobel_texture(Rp[b], int(round(_to_level(u0 - d0, s))), vk + int(round(p.dv / s)))
-    if b == p.levels and _faint_on(p):  # a faint surface's base level: the top one
+    if _is_faint(b, p):
         gl = _faint_texture(gl, p)
         gr = _faint_texture(gr, p)
     return max(s1, 0.0) * math.sqrt(_weight(gl, p.texture_scale) * _weight(gr, p.texture_scale)), gl
@@ -402,7 +408,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     conf, gl = _confidence(Lp, Rp, u0, v0, d0, s1, p, b)
     if s1 < p.min_similarity or gl < p.texture_min:
         return False, conf
-    if b == p.levels and _faint_on(p):
+    if _is_faint(b, p):
         # a faint surface: the full-resolution window sees mostly noise; the window one level
         # finer than the top one must still match at this disparity (a top-level window beside
         # a silhouette, matched at the nearer surface's disparity by it, mostly does not)
@@ -1397,7 +1403,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                 conv = conv and c
                 if not conv or s1 < p.settle:
                     break  # lost its match on the way down: no need to go on
-        if b == p.levels and conv and _faint_on(p):
+        if conv and _is_faint(b, p):
             # a faint surface is tested on the top level; its disparity comes from the level
             # below, with the full-resolution window's size there (a wider view of the faint
             # texture than the coarse window), unless the match is lost on the way
