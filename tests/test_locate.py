@@ -410,8 +410,9 @@ def test_faint_box_is_found_on_the_top_level(rig, box_z_m, preset):
         assert on_box.sum() >= 15 and np.all(rel[on_box] <= 0.05), f"seed {seed}"
         near = [o for o in res.obstacles if np.mean(label[res.obstacle == o.id] == 3) > 0.8]
         assert near and abs(near[0].nearest_distance - box_z_m) / box_z_m <= 0.03, f"seed {seed}"
-        # without it the box is all but invisible
-        off = qs.locate(pair.left, pair.right, rig, seed=seed, faint_texture_min=0.0)
+        # without it the box is all but invisible (a repeat's resolution, off too, settles a
+        # few bacteria on it on one of these pairs: a faint texture's peaks can fall on a grid)
+        off = qs.locate(pair.left, pair.right, rig, seed=seed, faint_texture_min=0.0, repeat_budget=0)
         assert np.sum(_depth_errors(off, pair)[1] == 3) < 3, f"seed {seed}"
 
 

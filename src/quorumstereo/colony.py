@@ -85,7 +85,7 @@ EngineParams = namedtuple("EngineParams", [
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local", "track_near",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
     "p_entry", "entry_strip", "receptor_half_u", "base_max", "side_probes", "side_similarity",
-    "faint_min", "faint_similarity",
+    "faint_min", "faint_similarity", "repeats",
 ])
 
 #: Faint surfaces (``faint_min``) are sensed only when the top level is this coarse: its
@@ -96,8 +96,9 @@ EngineParams = namedtuple("EngineParams", [
 FAINT_LEVEL = 3
 
 # Indices into the stats vector.
-ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, ST_SEEDED, ST_TRACKED, ST_SIDE = range(10)
-N_STATS = 10
+(ST_ITER, ST_EVALS, ST_QUORUM, ST_TO_GROUP, ST_TUMBLE, ST_SETTLED, ST_REPORTED, ST_SEEDED, ST_TRACKED, ST_SIDE,
+ ST_REPEAT, ST_RESOLVED) = range(12)
+N_STATS = 12
 
 #: Slants (disparity change per image column) a side-face probe tries: up to this much either
 #: way (beyond, one camera sees the face nearly edge on), on a grid this fine; a face grows on
@@ -264,6 +265,25 @@ def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _coarse_n(lev, dlo0, dhi0, scratch):
+    """How many scores :func:`_scan_coarse` wrote to ``scratch`` for that ray (at most)."""
+    s = 1 << lev
+    return min(int(math.ceil(dhi0 / s)) - int(math.floor(dlo0 / s)) + 1, scratch.shape[0])
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _looks_periodic(scratch, n, p):
+    """Whether the scores of a whole-ray scan ``scratch[:n]`` have three peaks or more that
+    match, on a grid (:func:`_periodic`) of 3 pixels or more: worth a repeat's resolution."""
+    base = scratch.shape[0] - 4 * REPEAT_CANDIDATES
+    if n > base:
+        return False
+    best, _ = _best_peak(scratch, n)
+    nc, gap = _candidates(scratch, n, best, p.min_similarity, base)
+    return nc >= 3 and gap >= 3 and _periodic(scratch, nc, base, gap)
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _climb(Lp, Rp, lev, u0, v0, d0, p, scratch, acc, stats, r=-1):
     """Chemotaxis along the ray at level ``lev``: a short scan of ``+-refine_r`` around ``d0``.
 
@@ -333,6 +353,244 @@ def _right_ray_best(Lp, Rp, lev, u_right, v, d_lo, r, p, scratch, acc, stats):
     return float(hi - best), s1, s2
 
 
+#: Candidate peaks a repeated texture's resolution (:func:`_resolve_repeat`) keeps track of;
+#: a ray with more is left unresolved.
+REPEAT_CANDIDATES = 24
+#: Coarsest pyramid level on which a repeated texture is resolved: a walk across a box face
+#: is short there. A finer one is taken while the repeats lie closer than :data:`REPEAT_GAP`
+#: pixels of the level (a fine stripe is a blur on level 2).
+REPEAT_LEVEL = 2
+REPEAT_GAP = 5
+#: Finest level a resolution goes down to: repeats closer than :data:`REPEAT_GAP` pixels there
+#: (10 px of the image) are left unresolved; a whole-ray scan at full resolution would cost
+#: more than the bacterium's sensing.
+REPEAT_FINEST = 1
+#: Most steps a walk along the row takes each way (on the resolution's level).
+REPEAT_WALK = 24
+#: A walk ends where its window is flatter than this (grey levels, standard deviation): a
+#: plain face's smooth shading matches at any disparity.
+REPEAT_FLAT_STD = 4.0
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _candidates(scratch, n, best, thr, base):
+    """The peaks of ``scratch[:n]`` that reach ``thr``, the best one (index ``best``) first,
+    as offsets from it in ``scratch[base:]``; their number (-1: more than
+    :data:`REPEAT_CANDIDATES`) and the least distance of one from the best.
+
+    Every peak that matches counts, not only those that fail the uniqueness test against the
+    best: a repeat seen through more blur or slant than the true one matches less well."""
+    scratch[base] = 0.0
+    nc = 1
+    gap = n
+    for k in range(1, n - 1):
+        if abs(k - best) <= 1 or scratch[k] < scratch[k - 1] or scratch[k] < scratch[k + 1]:
+            continue
+        if scratch[k] >= thr:
+            if nc == REPEAT_CANDIDATES:
+                return -1, gap
+            scratch[base + nc] = k - best
+            nc += 1
+            gap = min(gap, abs(k - best))
+    return nc, gap
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _periodic(scratch, nc, base, gap):
+    """Whether the candidates' offsets ``scratch[base:base + nc]`` (the best one's, 0, first;
+    the others in increasing order) lie on a grid of step ``gap``, give or take a pixel and a
+    sixth of the distance: a repeated texture's repeats do (a missing one leaves a double
+    step), the peaks of a texture that merely resembles itself here and there do not."""
+    for q in range(1, nc):
+        off = abs(scratch[base + q])
+        m = max(round(off / gap), 1.0)
+        if abs(off - m * gap) > 1.0 + off / 6.0:
+            return False
+    return True
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _fits_right(u, d, r, W):
+    """Whether the right window of left column ``u`` at disparity ``d +- 1`` lies in an image
+    ``W`` wide (level pixels)."""
+    return u - d - 1 - r >= 0 and u - d + 1 + r <= W - 1
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _matches_near(Lp, Rp, lev, swap, u, v, dv, e, r, thr, p, scratch, acc, stats):
+    """Whether the window at ``(u, v)`` of level ``lev`` matches at ``e``, or else at ``e +- 1``,
+    with similarity ``>= thr`` (``swap``, ``e``: as :func:`_lvl_scores` takes them)."""
+    n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, e, e, r, p.mode, scratch, acc)
+    stats[ST_EVALS] += n
+    if n == 1 and scratch[0] >= thr:
+        return True
+    n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, e - 1, e + 1, r, p.mode, scratch, acc)
+    stats[ST_EVALS] += n
+    return n == 3 and (scratch[0] >= thr or scratch[2] >= thr)
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _longest_run(Lp, Rp, lev, swap, uk, vk, dvk, dc, nc, dirn, r, thr, p, scratch, acc, stats, base):
+    """Walk the row from level-``lev`` column ``uk`` in direction ``dirn`` with every candidate
+    disparity ``dc + scratch[base + q]`` at once (``nc`` of them), each alive while its window
+    matches (``+- 1``) with similarity ``>= thr``, all of them ending where the walked window is
+    flat (:data:`REPEAT_FLAT_STD`); a step is a window's width, then a pixel where the last
+    candidates end together. A candidate whose window in the other image reaches that image's
+    border is kept but no longer walked: how far it goes is unknown.
+
+    ``swap``: the row of the right image, walked with its windows' matches in the left one
+    (``dc`` and the offsets are then negated disparities, as :func:`_lvl_scores` takes them).
+
+    Leaves in ``scratch[base + C + q]`` (``C``: :data:`REPEAT_CANDIDATES`) non-zero for the
+    candidates that may match furthest (several when they end on the same pixel, or within a
+    step of the last one, or the walk reaches the border of its image, or one was kept
+    unwalked), 0 for the others. Returns the last column it reached.
+    """
+    alive = scratch[base + REPEAT_CANDIDATES:base + 2 * REPEAT_CANDIDATES]  # 1 walked, 2 kept unwalked
+    ok = scratch[base + 2 * REPEAT_CANDIDATES:base + 3 * REPEAT_CANDIDATES]
+    W = Lp[lev].shape[1]
+    A = Rp[lev] if swap else Lp[lev]
+    for q in range(nc):
+        alive[q] = 1.0
+    n_kept = 0
+    u = uk
+    step = 2 * r + 1
+    flat_var = REPEAT_FLAT_STD * REPEAT_FLAT_STD
+    for _ in range(REPEAT_WALK + step):
+        un = u + dirn * step
+        if un < r or un > W - 1 - r:
+            return u
+        for q in range(nc):
+            if alive[q] == 1.0 and not _fits_right(un, dc + int(scratch[base + q]), r, W):
+                alive[q] = 2.0
+                n_kept += 1
+        flat = _window_var(A, un, vk, r) < flat_var
+        n_ok = 0
+        n_walk = 0
+        last = -1
+        for q in range(nc):
+            ok[q] = 0.0
+            if alive[q] == 1.0:
+                n_walk += 1
+                if not flat and _matches_near(Lp, Rp, lev, swap, un, vk, dvk, dc + int(scratch[base + q]), r, thr, p,
+                                              scratch, acc, stats):
+                    ok[q] = 1.0
+                    n_ok += 1
+                    last = q
+        if n_walk == 0:
+            return u  # every one kept unwalked
+        if n_ok == 0:
+            if step > 1:
+                step = 1  # the last ones end within this step: find where, pixel by pixel
+                continue
+            return u  # the last ones end on this pixel together
+        if n_ok == 1 and n_kept == 0:
+            # one goes further than every other, if it matches a step beyond too (not by the
+            # chance of one window); else they end together
+            uc = un + dirn * (r + 1)
+            eq = dc + int(scratch[base + last])
+            if r <= uc <= W - 1 - r and _fits_right(uc, eq, r, W) and not _matches_near(
+                    Lp, Rp, lev, swap, uc, vk, dvk, eq, r, thr, p, scratch, acc, stats):
+                return un
+            for q in range(nc):
+                alive[q] = ok[q]
+            return un
+        for q in range(nc):
+            if alive[q] == 1.0:
+                alive[q] = ok[q]
+        u = un
+    return u
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _resolve_repeat(Lp, Rp, u0, v0, dlo, dhi, p, scratch, acc, stats, swap=False):
+    """Which of the similar peaks along a ray is the surface's, on a repeated texture.
+
+    A periodic texture (stripes, a checkerboard) matches at its true disparity ``d`` and at
+    every repeat ``d + k P`` (``P`` its period in pixels), and a window alone cannot tell them
+    apart. A face of finite width can: along the row, its windows match at ``d`` over the
+    whole face, at ``d + k P`` over the face less ``|k| P`` pixels at one end. From
+    ``(u0, v0)`` the row is walked both ways with every peak that matches at once
+    (:func:`_longest_run`); the surface's peak is the one that matches furthest on both sides
+    (a repeat ``d + k P`` as far as it on one side, shorter by ``|k| P`` on the other), and
+    each side must tell some peaks apart.
+    On pyramid level :data:`REPEAT_LEVEL`, or finer (down to :data:`REPEAT_FINEST`) while the
+    repeats lie closer than :data:`REPEAT_GAP` pixels there. ``swap``: ``(u0, v0)`` is a pixel of the right image,
+    and its ray is sensed in the left one (the left-right check of a resolved point).
+
+    Returns ``(d, level, ok, u_lo, u_hi)``: the disparity (full-resolution px, sub-pixel) at
+    ``(u0, v0)``, the level it was resolved on, and whether the ray was resolved: not when no
+    peak or two go furthest on both sides, when there are more than
+    :data:`REPEAT_CANDIDATES` peaks, or when nothing along the ray matches. When the walks
+    ran and chose nothing, ``u_lo .. u_hi`` (full-resolution columns) is the stretch of the
+    row they covered, a repeated texture that nothing here resolves; else both are -1.
+    """
+    base = scratch.shape[0] - 4 * REPEAT_CANDIDATES  # the candidates live at the scratch's end
+    lev = min(REPEAT_LEVEL, p.levels)
+    sg = -1 if swap else 1  # the sign of the disparity as the kernels take it
+    while True:
+        s = 1 << lev
+        r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
+        uk = int(round(_to_level(u0, s)))
+        dvk = int(round(p.dv / s))
+        vk = int(round(_to_level(v0, s))) + (dvk if swap else 0)
+        dva = -dvk if swap else dvk
+        klo = int(math.floor(min(dlo, p.d_guard) / s))
+        khi = min(int(math.ceil(dhi / s)), klo + base - 1)
+        elo = -khi if swap else klo
+        n = _lvl_scores(Lp, Rp, lev, swap, uk, vk, dva, elo, elo + khi - klo, r, p.mode, scratch, acc)
+        stats[ST_EVALS] += n
+        if n <= 2:
+            return 0.0, lev, False, -1.0, -1.0
+        best, s1 = _best_peak(scratch, n)
+        if s1 < p.min_similarity:
+            return 0.0, lev, False, -1.0, -1.0
+        nc, gap = _candidates(scratch, n, best, p.min_similarity, base)
+        if nc < 0:
+            return 0.0, lev, False, -1.0, -1.0
+        if nc == 1 or gap >= REPEAT_GAP or lev <= REPEAT_FINEST:
+            break
+        lev -= 1
+    if nc > 1 and (gap < REPEAT_GAP or not _periodic(scratch, nc, base, gap)):
+        return 0.0, lev, False, -1.0, -1.0  # similar peaks, but not a texture's repeats (or too fine ones)
+    ec = elo + best  # the walk's peak at ``uk`` (a negated disparity when swapped)
+    if nc > 1:
+        # a repeat ends short of the face on one side; the surface's peak goes furthest on both
+        thr = p.min_similarity - 0.1
+        alive = scratch[base + REPEAT_CANDIDATES:base + 2 * REPEAT_CANDIDATES]
+        left = scratch[base + 3 * REPEAT_CANDIDATES:base + 4 * REPEAT_CANDIDATES]
+        ul = _longest_run(Lp, Rp, lev, swap, uk, vk, dva, ec, nc, -1, r, thr, p, scratch, acc, stats, base)
+        for q in range(nc):
+            left[q] = alive[q]
+        ur = _longest_run(Lp, Rp, lev, swap, uk, vk, dva, ec, nc, 1, r, thr, p, scratch, acc, stats, base)
+        qb = -1
+        n_l = 0
+        n_r = 0
+        for q in range(nc):
+            n_l += 1 if left[q] != 0.0 else 0
+            n_r += 1 if alive[q] != 0.0 else 0
+            if left[q] != 0.0 and alive[q] != 0.0:
+                if qb >= 0 or left[q] != 1.0 or alive[q] != 1.0:
+                    # two go as far on both sides (a tie), or one may, unwalked where its
+                    # window left the other image
+                    qb = -2
+                    break
+                qb = q
+        if n_l == nc or n_r == nc:
+            # one side told none apart (a border reached, or the true peak cut short beside a
+            # nearer obstacle that hides the surface from one camera): one side alone may err
+            qb = -2
+        if qb < 0:
+            return 0.0, lev, False, float(ul * s), float(ur * s)
+        ec += int(scratch[base + qb])
+    n = _lvl_scores(Lp, Rp, lev, swap, uk, vk, dva, ec - 1, ec + 1, r, p.mode, scratch, acc)
+    stats[ST_EVALS] += n
+    if n < 3 or scratch[1] < p.min_similarity or scratch[1] < scratch[0] or scratch[1] < scratch[2]:
+        return 0.0, lev, False, -1.0, -1.0
+    e = ec + _subpixel(scratch[0], scratch[1], scratch[2])
+    return sg * e * s, lev, True, -1.0, -1.0
+
+
 @njit(cache=True, nogil=True, inline="always")
 def _fits(u_left, u_right, lev, r, W):
     """Whether windows of half-size ``r`` at level ``lev`` around full-resolution columns
@@ -378,7 +636,7 @@ def _confidence(Lp, Rp, u0, v0, d0, s1, p, b=0):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
+def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0, rep=False, rep_lr=False):
     """Final tests of a point; returns ``(accepted, confidence)``.
 
     ``b``: the point's base level (:func:`_base_level`): ``s1`` is its similarity there, the
@@ -387,6 +645,10 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
     ``local``: only the tests near ``d0`` (similarity, texture, the fine left-right test, the
     receptors), for a bacterium carried over from a frame where its surface passed the
     whole-ray tests too (uniqueness, coarse left-right) within a few pixels of ``d0``.
+
+    ``rep``: a repeated texture whose peak the face's extent chose (:func:`_resolve_repeat`,
+    from the left pixel and from the right one), or a bacterium recruited by such a one: the
+    whole-ray tests, which its repeats fail by nature, are replaced by that choice.
 
     * similarity at full resolution at least ``min_similarity``, texture above the gate;
     * left-right near ``d0``: from the right pixel, the best match near ``d0`` comes back;
@@ -425,7 +687,9 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
                            p, scratch, acc, stats)
         if s0 < p.min_similarity:
             return False, conf
-    lev = max(p.check_level, b)
+    # a repeated texture's point is checked on its base level: it had no whole-ray test to
+    # catch a window beside a silhouette, and a coarser one sees more of the silhouette
+    lev = b if rep else max(p.check_level, b)
     sc = 1 << lev
     r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
     uk = int(round(_to_level(u0, sc)))
@@ -493,7 +757,7 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
             n_pairs += 1
         if n_pairs == 0:
             return False, conf
-    if p.unique_half > 0 and lu >= 0 and not local:
+    if p.unique_half > 0 and lu >= 0 and not local and not rep:
         # uniqueness again, on a finer level than the coarse sensing: a repeated texture that
         # the coarsest level aliased into one clear peak shows its repeats here
         su = 1 << lu
@@ -508,7 +772,14 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0):
         best, t1, t2 = _best_two_peaks(scratch, n, 1)
         if t1 <= LOWEST or abs(lo + best - d0 / su) > 1.0 or not _unique(t1, t2, p.uniqueness):
             return False, conf
-    if p.levels > 0 and not local:
+    if rep_lr and not local:
+        # recruited onto a repeated texture: the right pixel's own ray, resolved, must come back
+        # (a periodic surface beside the group's, with a repeat at the group's disparity,
+        # matches there as well as the group's does)
+        dr, lr_, okr, _, _ = _resolve_repeat(Lp, Rp, u0 - d0, v0, p.d_guard, p.d_max, p, scratch, acc, stats, True)
+        if not okr or abs(dr - d0) > max(p.lr_tol + 0.5, 0.75 * (1 << lr_)):
+            return False, conf
+    if p.levels > 0 and not local and not rep:
         # left-right over the whole range on the coarsest level: the right pixel's own best
         # match must come back (an occluded left pixel, or one whose match lies outside the
         # right image, borrows a right pixel that belongs to another, nearer surface), and be
@@ -774,7 +1045,7 @@ def _xyz(u, v, d, p, out3):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren, lev):
+def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats, barren, periodic, lev):
     """Place bacterium ``i`` at pixel ``(u, v)`` and let it sense its whole ray at level ``lev``
     (the top level, or a finer one next to a side border: :func:`_entry_pixel`)."""
     bu[i] = u
@@ -785,9 +1056,36 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     # the ray is sensed beyond the volume's far end too: a surface behind it (a far wall)
     # must be seen there, not mistaken for the best match inside the volume
     d, s1, uniq = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
+    g = _base_level(Lp, u, v, p)[1]
+    work[i, 10] = 0.0
+    if (p.repeats > 0 and p.levels > 0 and not uniq and s1 >= p.min_similarity and g >= p.texture_min
+            and d >= dlo - 0.5 * (1 << lev) and stats[ST_REPEAT] < p.repeats
+            and periodic[_cell(periodic, u, v, Lp[0].shape[1], Lp[0].shape[0])] == 0.0
+            and _looks_periodic(scratch, _coarse_n(lev, min(dlo, p.d_guard), dhi, scratch), p)):
+        # similar peaks along the ray: a repeated texture, which the face's extent may resolve
+        dr, rl, ok, u_lo, u_hi = _resolve_repeat(Lp, Rp, u, v, dlo, dhi, p, scratch, acc, stats)
+        stats[ST_REPEAT] += 1
+        if u_lo >= 0.0:
+            # the walks chose nothing over this stretch of the row: no ray there is tried again
+            H, W = Lp[0].shape
+            cy, cx0 = _cell(periodic, min(u_lo, u_hi), v, W, H)
+            _, cx1 = _cell(periodic, max(u_lo, u_hi), v, W, H)
+            for cx in range(cx0, cx1 + 1):
+                periodic[cy, cx] = 1.0
+        if ok:
+            # left-right: the right pixel's own ray, resolved the same way, must come back (a
+            # left pixel hidden from the right camera beside a nearer obstacle borrows a repeat
+            # that the right pixel's ray, bounded by that obstacle there, cannot tell apart)
+            dr2, rl2, ok2, _, _ = _resolve_repeat(Lp, Rp, u - dr, v, p.d_guard, p.d_max, p, scratch, acc, stats, True)
+            ok = ok2 and abs(dr2 - dr) <= max(p.lr_tol + 0.5, 0.75 * (1 << max(rl, rl2)))
+        if ok:
+            d = dr
+            uniq = True
+            work[i, 9] = rl  # its coarse-to-fine climb starts below the level it was resolved on
+            work[i, 10] = 1.0
+            stats[ST_RESOLVED] += 1
     bd[i] = d
     bsim[i] = s1
-    g = _base_level(Lp, u, v, p)[1]
     bfit[i] = max(s1, 0.0) * _weight(g, p.texture_scale) if s1 > LOWEST else LOWEST
     inside = d >= dlo - 0.5 * (1 << lev)
     work[i, 3] = 1.0 if (uniq and inside and g >= p.texture_min and s1 > LOWEST) else 0.0
@@ -796,6 +1094,33 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
         H, W = Lp[0].shape
         cy, cx = _cell(barren, u, v, W, H)
         barren[cy, cx] += 1.0
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _adopt_repeat(Lp, Rp, i, u, v, d, lev, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
+    """Place bacterium ``i`` at ``(u, v)`` with the resolved disparity ``d`` of the repeated
+    texture of the bacterium that recruited it, if its window matches there on level ``lev``
+    (the peak within a pixel of the level); returns whether it settled."""
+    s = 1 << lev
+    r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
+    dk, ok = _peak_sub(Lp, Rp, lev, int(round(_to_level(u, s))), int(round(_to_level(v, s))), int(round(p.dv / s)),
+                       int(round(d / s)), 1, r, p.min_similarity, p, scratch, acc, stats)
+    if not ok or not (dlo - 0.5 * s <= dk * s <= dhi + 0.5 * s):
+        return False
+    _, sim = _peak_near(Lp, Rp, lev, False, int(round(_to_level(u, s))), int(round(_to_level(v, s))),
+                        int(round(p.dv / s)), int(round(dk)), 0, r, p, scratch, acc, stats)
+    g = _base_level(Lp, u, v, p)[1]
+    bu[i] = u
+    bv[i] = v
+    bd[i] = dk * s
+    bsim[i] = sim
+    bfit[i] = max(sim, 0.0) * _weight(g, p.texture_scale)
+    work[i, 3] = 1.0
+    work[i, 6] = dlo
+    work[i, 7] = dhi
+    work[i, 9] = lev
+    work[i, 10] = 2.0
+    return True
 
 
 @njit(cache=True, nogil=True, inline="always")
@@ -1182,21 +1507,25 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren, iwork, fwork,
+def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, acc, work, barren, periodic, iwork, fwork,
             small, cover):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
-    ``work`` is an ``(agents, 10)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
+    ``work`` is an ``(agents, 11)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
     4 neighbour count, 5 near-quorum flag, 6-7 the ray's disparity range in the volume, 8 how
     far (px, signed) a carried-over bacterium climbed from its predicted disparity (0 for others),
-    9 the pyramid level of its last whole-ray sensing.
+    9 the pyramid level of its last whole-ray sensing (or of its repeat's resolution), 10 whether
+    its peak was chosen among a repeated texture's (:func:`_resolve_repeat`).
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
+    ``periodic``, a grid like it, marks the cells where a repeated texture's resolution walked
+    and chose nothing (reset here); no ray in them is tried again.
     ``iwork`` ``(3, agents)`` int64, ``fwork`` ``(5, agents)`` float64 and ``small`` ``(16,)``
     float64 are scratch (see :class:`EngineBuffers`): the colony allocates nothing.
     """
     np.random.seed(p.seed)
     barren[:, :] = 0.0
+    periodic[:, :] = 0.0
     m = p.agents
     H, W = Lp[0].shape
     top = p.levels
@@ -1217,6 +1546,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         bstate[i] = STATE_UNSETTLED
         work[i, 8] = 0.0
         work[i, 9] = top
+        work[i, 10] = 0.0
         if i < n_seeds and _seeded(Lp, Rp, i, seeds[i, 0], seeds[i, 1], seeds[i, 2], margin, seed_margin, p,
                                    bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
             bstate[i] = STATE_SEEDED
@@ -1224,7 +1554,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             continue
         if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
             _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit, work,
-                   scratch, acc, stats, barren, int(tmp4[4]))
+                   scratch, acc, stats, barren, periodic, int(tmp4[4]))
         else:
             bu[i] = 0.5 * W
             bv[i] = 0.5 * H
@@ -1360,20 +1690,27 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
                     lr = top
                     if p.p_entry > 0.0:
                         lr = min(_fit_level(nu, p, W), _fit_level(nu - bd[kk], p, W))
-                    if g >= p.texture_min and dlo <= bd[kk] <= dhi:
+                    if g >= p.texture_min and dlo <= bd[kk] <= dhi and work[kk, 10] != 0.0:
+                        # recruited by a bacterium whose repeated texture was resolved: the group's
+                        # peak, on the level it was resolved on (a coarser one blurs its repeats)
+                        if _adopt_repeat(Lp, Rp, i, nu, nv, bd[kk], int(work[kk, 9]), dlo, dhi, p, bu, bv, bd,
+                                         bsim, bfit, work, scratch, acc, stats):
+                            moved = True
+                            stats[ST_TO_GROUP] += 1
+                    elif g >= p.texture_min and dlo <= bd[kk] <= dhi:
                         d, s1, conv = _climb(Lp, Rp, lr, nu, nv, bd[kk], p, scratch, acc, stats)
                         if conv and s1 >= p.settle and dlo <= d <= dhi:
                             # the group's depth fits here: the bacterium moves there and senses
                             # its whole ray (the group's depth must be this ray's unique best)
                             _sense(Lp, Rp, i, nu, nv, dlo, dhi, p, bu, bv, bd, bsim, bfit, work,
-                                   scratch, acc, stats, barren, lr)
+                                   scratch, acc, stats, barren, periodic, lr)
                             moved = True
                             stats[ST_TO_GROUP] += 1
             if not moved:
                 # tumble: immigrate to a fresh random place
                 if _immigrant_pixel(Lp, Rp, margin, p, tmp4, scratch, acc, stats, barren):
                     _sense(Lp, Rp, i, tmp4[0], tmp4[1], tmp4[2], tmp4[3], p, bu, bv, bd, bsim, bfit,
-                           work, scratch, acc, stats, barren, int(tmp4[4]))
+                           work, scratch, acc, stats, barren, periodic, int(tmp4[4]))
                     stats[ST_TUMBLE] += 1
         n_now = 0
         for i in range(m):
@@ -1429,7 +1766,8 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             local = bstate[i] == STATE_SEEDED and abs(work[i, 8]) <= p.track_local
             if not local and bstate[i] != STATE_SEEDED and p.track_near > 0.0:
                 local = _near_tracked(bu, bv, bd, bstate, n_seeds, bu[i], bv[i], d, p.track_near)
-            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local, b)
+            acc_ok, conf = _accept(Lp, Rp, bu[i], bv[i], d, s1, p, scratch, acc, stats, local, b,
+                                     work[i, 10] != 0.0, work[i, 10] == 2.0)
         bfit[i] = conf
         if ok and acc_ok:
             bstate[i] = STATE_REPORTED
@@ -1662,11 +2000,12 @@ class EngineBuffers:
         self.bfit = np.zeros(agents)
         self.bstate = np.zeros(agents, np.int64)
         self.stats = np.zeros(N_STATS)
-        n = max(int(max_disp_span) + 8, 64)
+        n = max(int(max_disp_span) + 8, 64) + 4 * REPEAT_CANDIDATES  # the end: a repeat's peaks
         self.scratch = np.zeros(n)
         self.acc = np.zeros((3, n + 32), np.float32)  # room for the column sums of windows up to 31 px
-        self.work = np.zeros((agents, 10))
+        self.work = np.zeros((agents, 11))
         self.barren = np.zeros(BARREN_GRID)
+        self.periodic = np.zeros(BARREN_GRID)  # cells of a repeated texture nothing resolves
         # the colony's own scratch: depth order, sweep and quorum indices; recruitment weights
         # and the sweep's positions; a few values
         self.iwork = np.zeros((3, agents), np.int64)
@@ -1694,7 +2033,8 @@ def stats_dict(stats: np.ndarray) -> dict:
             "max_quorum_bacteria": int(stats[ST_QUORUM]), "moved_to_group": int(stats[ST_TO_GROUP]),
             "tumbles": int(stats[ST_TUMBLE]), "settled": int(stats[ST_SETTLED]),
             "reported": int(stats[ST_REPORTED]), "carried_over": int(stats[ST_SEEDED]),
-            "tracked": int(stats[ST_TRACKED]), "side_faces": int(stats[ST_SIDE])}
+            "tracked": int(stats[ST_TRACKED]), "side_faces": int(stats[ST_SIDE]),
+            "repeat_rays": int(stats[ST_REPEAT]), "repeats_resolved": int(stats[ST_RESOLVED])}
 
 
 _NO_SEEDS = np.zeros((0, 3))
@@ -1711,7 +2051,7 @@ def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers
     seeds = _NO_SEEDS if seeds is None else np.ascontiguousarray(seeds, dtype=np.float64).reshape(-1, 3)
     _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work, buffers.barren, buffers.iwork, buffers.fwork, buffers.small,
+            buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
             buffers.cover_grid(pyr_left[0].shape, params))
 
 

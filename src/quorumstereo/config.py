@@ -70,6 +70,18 @@ class LocatorConfig:
         A faint surface's window one level finer than the top must match at its disparity
         at least this well (the full-resolution window sees mostly noise there), and its
         refined disparity is kept only if it does.
+    repeat_budget : int
+        Repeated textures (stripes, a checkerboard) match at every repeat along a ray and fail
+        the uniqueness test everywhere. A bacterium whose whole-ray sensing shows three peaks
+        or more on a grid walks the row with all of them at once: the surface's peak matches
+        furthest on both sides of a face of finite width, a repeat ``k`` periods away ends
+        ``k`` periods short on one side. The right pixel's ray, resolved the same way, must
+        come back; bacteria it recruits take its disparity and are checked likewise. This is
+        how many rays a colony run tries to resolve (0: none; none without a pyramid,
+        ``levels=0``, whose full-resolution peaks are too close). Three sets of 60 rendered
+        dev scenes (seeds 97-99): boxes found 209 -> 213 of 291 (striped 3 -> 6 of 23),
+        phantoms 3 -> 4, acc5 0.989-0.994 without, 0.989-0.993 with, time per frame 9 %
+        more in the median, up to 2x on stripes from wall to wall.
 
     Colony
     ------
@@ -238,6 +250,7 @@ class LocatorConfig:
     base_levels: int = 2
     faint_texture_min: float = 3.0
     faint_similarity: float = 0.6
+    repeat_budget: int = 32
     levels: int | None = None
     iterations: int = 4
     stream_iterations: int | None = 2
@@ -301,6 +314,7 @@ class LocatorConfig:
             _int_in("uniqueness_span_px", self.uniqueness_span_px, 0, 4096)
         _int_in("check_level", self.check_level, 0, 3)
         _int_in("side_probes", self.side_probes, 0, 100_000)
+        _int_in("repeat_budget", self.repeat_budget, 0, 100_000)
         if self.consistency_px is not None:
             _int_in("consistency_px", self.consistency_px, 0, 32)
         if self.vertical_offset_px != "auto":
