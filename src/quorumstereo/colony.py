@@ -515,8 +515,9 @@ def _resolve_repeat(Lp, Rp, u0, v0, dlo, dhi, p, scratch, acc, stats, swap=False
     (a repeat ``d + k P`` as far as it on one side, shorter by ``|k| P`` on the other), and
     each side must tell some peaks apart.
     On pyramid level :data:`REPEAT_LEVEL`, or finer (down to :data:`REPEAT_FINEST`) while the
-    repeats lie closer than :data:`REPEAT_GAP` pixels there. ``swap``: ``(u0, v0)`` is a pixel of the right image,
-    and its ray is sensed in the left one (the left-right check of a resolved point).
+    repeats lie closer than :data:`REPEAT_GAP` pixels there. ``swap``: ``(u0, v0)`` is a
+    pixel of the right image, and its ray is sensed in the left one (the left-right check of
+    a resolved point).
 
     Returns ``(d, level, ok, u_lo, u_hi)``: the disparity (full-resolution px, sub-pixel) at
     ``(u0, v0)``, the level it was resolved on, and whether the ray was resolved: not when no
@@ -648,7 +649,9 @@ def _accept(Lp, Rp, u0, v0, d0, s1, p, scratch, acc, stats, local=False, b=0, re
 
     ``rep``: a repeated texture whose peak the face's extent chose (:func:`_resolve_repeat`,
     from the left pixel and from the right one), or a bacterium recruited by such a one: the
-    whole-ray tests, which its repeats fail by nature, are replaced by that choice.
+    whole-ray tests, which its repeats fail by nature, are replaced by that choice; and its
+    receptors are taken on its base level. ``rep_lr``: one recruited by such a one, whose
+    right pixel's ray must be resolved back to ``d0`` here.
 
     * similarity at full resolution at least ``min_similarity``, texture above the gate;
     * left-right near ``d0``: from the right pixel, the best match near ``d0`` comes back;
