@@ -79,9 +79,11 @@ class LocatorConfig:
         come back; bacteria it recruits take its disparity and are checked likewise. This is
         how many rays a colony run tries to resolve (0: none; none without a pyramid,
         ``levels=0``, whose full-resolution peaks are too close). Three sets of 60 rendered
-        dev scenes (seeds 97-99): boxes found 209 -> 213 of 291 (striped 3 -> 6 of 23),
-        phantoms 3 -> 4, acc5 0.989-0.994 without, 0.989-0.993 with, time per frame 9 %
-        more in the median, up to 2x on stripes from wall to wall.
+        dev scenes (seeds 97-99): boxes found 209 of 291 either way (striped 3 -> 5 of 23,
+        checkered 16 -> 17 of 25, others lost to the recruits they draw), phantoms 3 -> 4,
+        acc5 0.989-0.994 without, 0.990-0.994 with, time per frame 8 % more in the median,
+        up to 2x on stripes from wall to wall. A checkered box at 1.5 m: 27-33 points
+        instead of 0-10.
 
     Colony
     ------
