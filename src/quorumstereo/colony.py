@@ -238,8 +238,9 @@ def _lvl_scores(Lp, Rp, lev, swap, u, v, dv, d_lo, d_hi, r, mode, out, acc):
 def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
     """Sense a whole ray at pyramid level ``lev`` and climb to its best disparity.
 
-    Returns ``(d0, s1, unique)``: the best disparity in full-resolution pixels (sub-pixel at
-    this level), its similarity, and whether it passed the uniqueness test along the ray.
+    Returns ``(d0, s1, unique, n)``: the best disparity in full-resolution pixels (sub-pixel
+    at this level), its similarity, whether it passed the uniqueness test along the ray, and
+    how many scores along the ray it left in ``scratch``.
     """
     s = 1 << lev
     r = p.r_coarse if lev > 0 else p.r_fine
@@ -253,29 +254,22 @@ def _scan_coarse(Lp, Rp, lev, u0, v0, dlo0, dhi0, p, scratch, acc, stats):
     n = _lvl_scores(Lp, Rp, lev, False, uk, vk, dvk, klo, khi, r, p.mode, scratch, acc)
     stats[ST_EVALS] += n
     if n <= 0:
-        return 0.0, LOWEST, False
+        return 0.0, LOWEST, False, 0
     best, s1, s2 = _best_two_peaks(scratch, n, 1)
     if s1 <= LOWEST:
-        return 0.0, LOWEST, False
+        return 0.0, LOWEST, False, n
     off = 0.0
     if 0 < best < n - 1:
         off = _subpixel(scratch[best - 1], s1, scratch[best + 1])
     dk = klo + best + off
-    return dk * s, s1, _unique(s1, s2, p.uniqueness)
-
-
-@njit(cache=True, nogil=True, inline="always")
-def _coarse_n(lev, dlo0, dhi0, scratch):
-    """How many scores :func:`_scan_coarse` wrote to ``scratch`` for that ray (at most)."""
-    s = 1 << lev
-    return min(int(math.ceil(dhi0 / s)) - int(math.floor(dlo0 / s)) + 1, scratch.shape[0])
+    return dk * s, s1, _unique(s1, s2, p.uniqueness), n
 
 
 @njit(cache=True, nogil=True, inline="always")
 def _looks_periodic(scratch, n, p):
     """Whether the scores of a whole-ray scan ``scratch[:n]`` have three peaks or more that
     match, on a grid (:func:`_periodic`) of 3 pixels or more: worth a repeat's resolution."""
-    base = scratch.shape[0] - 4 * REPEAT_CANDIDATES
+    base = _repeat_base(scratch)
     if n > base:
         return False
     best, _ = _best_peak(scratch, n)
@@ -373,6 +367,14 @@ REPEAT_FLAT_STD = 4.0
 
 
 @njit(cache=True, nogil=True, inline="always")
+def _repeat_base(scratch):
+    """Where a repeat's candidates live: the last ``4 REPEAT_CANDIDATES`` values of ``scratch``
+    (offsets, walk states, a step's matches, the left walk's result; see
+    :class:`EngineBuffers`), beyond any ray scan's scores."""
+    return scratch.shape[0] - 4 * REPEAT_CANDIDATES
+
+
+@njit(cache=True, nogil=True, inline="always")
 def _candidates(scratch, n, best, thr, base):
     """The peaks of ``scratch[:n]`` that reach ``thr``, the best one (index ``best``) first,
     as offsets from it in ``scratch[base:]``; their number (-1: more than
@@ -427,6 +429,18 @@ def _matches_near(Lp, Rp, lev, swap, u, v, dv, e, r, thr, p, scratch, acc, stats
     n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, e - 1, e + 1, r, p.mode, scratch, acc)
     stats[ST_EVALS] += n
     return n == 3 and (scratch[0] >= thr or scratch[2] >= thr)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _centre_peak(Lp, Rp, lev, swap, u, v, dv, e, r, thr, p, scratch, acc, stats):
+    """The sub-pixel peak at ``e`` (``swap``, ``e``: as :func:`_lvl_scores` takes them) on
+    level ``lev``: ``(e + offset, similarity at e, ok)``, ``ok`` when the score at ``e`` reaches
+    ``thr`` and is no lower than at ``e +- 1``."""
+    n = _lvl_scores(Lp, Rp, lev, swap, u, v, dv, e - 1, e + 1, r, p.mode, scratch, acc)
+    stats[ST_EVALS] += n
+    if n < 3 or scratch[1] < thr or scratch[1] < scratch[0] or scratch[1] < scratch[2]:
+        return float(e), LOWEST, False
+    return e + _subpixel(scratch[0], scratch[1], scratch[2]), scratch[1], True
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -526,7 +540,7 @@ def _resolve_repeat(Lp, Rp, u0, v0, dlo, dhi, p, scratch, acc, stats, swap=False
     ran and chose nothing, ``u_lo .. u_hi`` (full-resolution columns) is the stretch of the
     row they covered, a repeated texture that nothing here resolves; else both are -1.
     """
-    base = scratch.shape[0] - 4 * REPEAT_CANDIDATES  # the candidates live at the scratch's end
+    base = _repeat_base(scratch)
     lev = min(REPEAT_LEVEL, p.levels)
     sg = -1 if swap else 1  # the sign of the disparity as the kernels take it
     while True:
@@ -584,11 +598,9 @@ def _resolve_repeat(Lp, Rp, u0, v0, dlo, dhi, p, scratch, acc, stats, swap=False
         if qb < 0:
             return 0.0, lev, False, float(ul * s), float(ur * s)
         ec += int(scratch[base + qb])
-    n = _lvl_scores(Lp, Rp, lev, swap, uk, vk, dva, ec - 1, ec + 1, r, p.mode, scratch, acc)
-    stats[ST_EVALS] += n
-    if n < 3 or scratch[1] < p.min_similarity or scratch[1] < scratch[0] or scratch[1] < scratch[2]:
+    e, _, ok = _centre_peak(Lp, Rp, lev, swap, uk, vk, dva, ec, r, p.min_similarity, p, scratch, acc, stats)
+    if not ok:
         return 0.0, lev, False, -1.0, -1.0
-    e = ec + _subpixel(scratch[0], scratch[1], scratch[2])
     return sg * e * s, lev, True, -1.0, -1.0
 
 
@@ -1058,13 +1070,13 @@ def _sense(Lp, Rp, i, u, v, dlo, dhi, p, bu, bv, bd, bsim, bfit, work, scratch, 
     work[i, 9] = lev
     # the ray is sensed beyond the volume's far end too: a surface behind it (a far wall)
     # must be seen there, not mistaken for the best match inside the volume
-    d, s1, uniq = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
+    d, s1, uniq, n_ray = _scan_coarse(Lp, Rp, lev, u, v, min(dlo, p.d_guard), dhi, p, scratch, acc, stats)
     g = _base_level(Lp, u, v, p)[1]
     work[i, 10] = 0.0
     if (p.repeats > 0 and p.levels > 0 and not uniq and s1 >= p.min_similarity and g >= p.texture_min
             and d >= dlo - 0.5 * (1 << lev) and stats[ST_REPEAT] < p.repeats
             and periodic[_cell(periodic, u, v, Lp[0].shape[1], Lp[0].shape[0])] == 0.0
-            and _looks_periodic(scratch, _coarse_n(lev, min(dlo, p.d_guard), dhi, scratch), p)):
+            and _looks_periodic(scratch, n_ray, p)):
         # similar peaks along the ray: a repeated texture, which the face's extent may resolve
         dr, rl, ok, u_lo, u_hi = _resolve_repeat(Lp, Rp, u, v, dlo, dhi, p, scratch, acc, stats)
         stats[ST_REPEAT] += 1
@@ -1106,12 +1118,10 @@ def _adopt_repeat(Lp, Rp, i, u, v, d, lev, dlo, dhi, p, bu, bv, bd, bsim, bfit, 
     (the peak within a pixel of the level); returns whether it settled."""
     s = 1 << lev
     r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
-    dk, ok = _peak_sub(Lp, Rp, lev, int(round(_to_level(u, s))), int(round(_to_level(v, s))), int(round(p.dv / s)),
-                       int(round(d / s)), 1, r, p.min_similarity, p, scratch, acc, stats)
+    dk, sim, ok = _centre_peak(Lp, Rp, lev, False, int(round(_to_level(u, s))), int(round(_to_level(v, s))),
+                               int(round(p.dv / s)), int(round(d / s)), r, p.min_similarity, p, scratch, acc, stats)
     if not ok or not (dlo - 0.5 * s <= dk * s <= dhi + 0.5 * s):
         return False
-    _, sim = _peak_near(Lp, Rp, lev, False, int(round(_to_level(u, s))), int(round(_to_level(v, s))),
-                        int(round(p.dv / s)), int(round(dk)), 0, r, p, scratch, acc, stats)
     g = _base_level(Lp, u, v, p)[1]
     bu[i] = u
     bv[i] = v
@@ -1419,7 +1429,7 @@ def _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, f
                 if top > 0:
                     # a clear upright surface far from any plane through the source (the
                     # background beside a silhouette): no side face here
-                    d0, s0, uniq = _scan_coarse(Lp, Rp, top, float(u1), float(v1), min(dlo, p.d_guard), dhi, p,
+                    d0, s0, uniq, _ = _scan_coarse(Lp, Rp, top, float(u1), float(v1), min(dlo, p.d_guard), dhi, p,
                                                 scratch, acc, stats)
                     if uniq and s0 >= p.side_similarity and abs(d0 - bd[i]) > reach_px:
                         continue
