@@ -456,3 +456,22 @@ def test_coarse_texture_is_matched_on_a_coarser_level(rig, box12):
         assert not [o for o in r.obstacles if o.nearest_distance < 1.0]  # nothing before the box
     with pytest.raises(ValueError, match=r"base_levels must be an integer in \[0, 2\]"):
         LocatorConfig(base_levels=3)
+
+
+def test_depth_sort_is_the_stable_argsort():
+    """The colony's depth order (a merge sort, the quorum sweep's) against numpy's stable sort,
+    from the index order each frame starts with and from shuffled ones, ties included."""
+    from quorumstereo.colony import _sort_by_depth
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        m = int(rng.integers(0, 400))
+        n = m + int(rng.integers(0, 5))
+        work = np.zeros((n, 11))
+        work[:, 2] = np.round(rng.uniform(0.3, 3.0, n), int(rng.integers(0, 3)))  # 0 decimals: many ties
+        order = rng.permutation(n).astype(np.int64) if trial % 2 else np.arange(n, dtype=np.int64)
+        want = order.copy()
+        want[:m] = order[:m][np.argsort(work[order[:m], 2], kind="stable")]
+        got = order.copy()
+        _sort_by_depth(got, work, m, np.zeros(n, np.int64))
+        np.testing.assert_array_equal(got, want)

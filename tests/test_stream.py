@@ -227,3 +227,39 @@ def test_carry_over_matches_the_obvious_version():
         got = carry_over_seeds(pts, fit, group, climb, rig, n_max)
         assert got.shape == want.shape
         np.testing.assert_array_equal(got, want)
+
+
+def _random_pose(rng):
+    a = rng.uniform(-np.pi, np.pi)
+    T = np.eye(4)
+    T[:3, :3] = [[np.cos(a), 0.0, np.sin(a)], [0.0, 1.0, 0.0], [-np.sin(a), 0.0, np.cos(a)]]
+    T[:3, 3] = rng.uniform(-3, 3, 3)
+    return T
+
+
+def test_carry_over_moves_the_points_by_the_rigs_motion():
+    """With both poses the kernel moves the last frame's points into the new rig frame itself:
+    as the obvious version on points moved by ``inv(T_new) @ T_prev``."""
+    from quorumstereo.colony import carry_over_seeds
+
+    rig = qs.StereoRig.seed()
+    rng = np.random.default_rng(5)
+    for trial in range(30):
+        n = int(rng.integers(0, 300))
+        pts = np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-0.6, 1.5, n), rng.uniform(0.3, 4, n)])
+        fit, group, climb = rng.random(n), rng.integers(-1, 5, n), rng.normal(0, 2, n)
+        T_prev = _random_pose(rng)
+        T_new = T_prev.copy()
+        T_new[:3, 3] += rng.normal(0, 0.05, 3)  # a small step, and a turn
+        T_new[:3, :3] = _random_pose(np.random.default_rng(trial))[:3, :3] if trial % 3 == 0 else T_new[:3, :3]
+        rel = np.linalg.inv(T_new) @ T_prev
+        moved = pts @ rel[:3, :3].T + rel[:3, 3]
+        want = slow_carry_over(moved, fit, group, climb, rig, 200)
+        got = carry_over_seeds(pts, fit, group, climb, rig, 200, T_world_rig=T_new, T_world_rig_prev=T_prev)
+        assert got.shape == want.shape
+        np.testing.assert_allclose(got, want, rtol=0, atol=1e-9)
+    with pytest.raises(ValueError, match="poses must be"):
+        carry_over_seeds(pts, fit, group, climb, rig, 200, T_world_rig=np.eye(3), T_world_rig_prev=np.eye(4))
+    left = np.zeros((rig.height, rig.width), np.uint8)
+    with pytest.raises(ValueError, match="T_world_rig must be a"):
+        qs.Locator(rig).update(left, left, 0, T_world_rig=np.eye(3))

@@ -1157,16 +1157,51 @@ def _pick(cum, m, x):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _sort_by_depth(order, work, m):
-    """Insertion sort of ``order`` by ``work[:, 2]`` (depth); fast on a nearly sorted order."""
-    for a in range(1, m):
-        k = order[a]
-        z = work[k, 2]
-        b = a - 1
-        while b >= 0 and work[order[b], 2] > z:
-            order[b + 1] = order[b]
-            b -= 1
-        order[b + 1] = k
+def _sort_by_depth(order, work, m, tmp):
+    """Stable sort of ``order[:m]`` by ``work[:, 2]`` (depth): a bottom-up merge sort through
+    ``tmp`` (``>= m``), after runs of 8 sorted by insertion. Each frame starts from the index
+    order, which an insertion sort alone took quadratic time to sort (0.03 ms a stream frame)."""
+    run = 8
+    for a0 in range(0, m, run):
+        a1 = min(a0 + run, m)
+        for a in range(a0 + 1, a1):
+            k = order[a]
+            z = work[k, 2]
+            b = a - 1
+            while b >= a0 and work[order[b], 2] > z:
+                order[b + 1] = order[b]
+                b -= 1
+            order[b + 1] = k
+    width = run
+    in_tmp = False  # where the sorted runs are
+    while width < m:
+        if in_tmp:
+            _merge_runs(tmp, order, work, m, width)
+        else:
+            _merge_runs(order, tmp, work, m, width)
+        in_tmp = not in_tmp
+        width *= 2
+    if in_tmp:
+        for k in range(m):
+            order[k] = tmp[k]
+
+
+@njit(cache=True, nogil=True, _nrt=False, inline="always")
+def _merge_runs(src, dst, work, m, width):
+    """One pass of :func:`_sort_by_depth`: the sorted runs of ``width`` in ``src[:m]``, merged
+    in pairs into ``dst`` (on a tie, the left run's first: stable)."""
+    for lo in range(0, m, 2 * width):
+        mid = min(lo + width, m)
+        hi = min(lo + 2 * width, m)
+        i = lo
+        j = mid
+        for k in range(lo, hi):
+            if i < mid and (j >= hi or not work[src[j], 2] < work[src[i], 2]):
+                dst[k] = src[i]
+                i += 1
+            else:
+                dst[k] = src[j]
+                j += 1
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -1600,10 +1635,10 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             work[i, 4] = 0.0
             work[i, 5] = 0.0
         # neighbours within h/2, among settled bacteria; pairs are swept in order of depth
-        # (an insertion sort of the last order: bacteria move little between rounds), over a
+        # (a stable merge sort, from the last round's order), over a
         # contiguous copy of the settled ones' positions (a group on one obstacle makes the
         # sweep quadratic: it must not chase indices through ``work``)
-        _sort_by_depth(order, work, m)
+        _sort_by_depth(order, work, m, quorum_idx)
         ns = 0
         for a in range(m):
             i = order[a]
@@ -1904,9 +1939,11 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, p, idx, uv, disp, fit, pts, c
 
 
 @njit(cache=True, nogil=True)
-def _carry_over(pts, fitness, obstacle, climb, fx, fy, cx0, cy0, half_b, fxb, doffs, width, height, n_max):
+def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0, cy0, half_b, fxb, doffs, width,
+                height, n_max):
     """Where the last frame's points start the next frame: ``(u, v, d)`` rows (see
-    :func:`carry_over_seeds`)."""
+    :func:`carry_over_seeds`); ``moved``: the points are in the rig frame of pose ``T_prev``
+    and are moved into that of ``T_new`` (both rigid)."""
     n = pts.shape[0]
     kept = np.empty(n, np.int64)
     u = np.empty(n)
@@ -1915,11 +1952,19 @@ def _carry_over(pts, fitness, obstacle, climb, fx, fy, cx0, cy0, half_b, fxb, do
     nk = 0
     g_max = -1
     for i in range(n):
-        z = pts[i, 2]
+        x, y, z = pts[i, 0], pts[i, 1], pts[i, 2]
+        if moved:
+            # into the world by the last pose, out of it by the new one: R_new^T (R_prev p + t_prev - t_new)
+            wx = T_prev[0, 0] * x + T_prev[0, 1] * y + T_prev[0, 2] * z + T_prev[0, 3] - T_new[0, 3]
+            wy = T_prev[1, 0] * x + T_prev[1, 1] * y + T_prev[1, 2] * z + T_prev[1, 3] - T_new[1, 3]
+            wz = T_prev[2, 0] * x + T_prev[2, 1] * y + T_prev[2, 2] * z + T_prev[2, 3] - T_new[2, 3]
+            x = T_new[0, 0] * wx + T_new[1, 0] * wy + T_new[2, 0] * wz
+            y = T_new[0, 1] * wx + T_new[1, 1] * wy + T_new[2, 1] * wz
+            z = T_new[0, 2] * wx + T_new[1, 2] * wy + T_new[2, 2] * wz
         if not z > 1e-6:
             continue
-        ui = fx * (pts[i, 0] + half_b) / z + cx0
-        vi = cy0 - fy * pts[i, 1] / z
+        ui = fx * (x + half_b) / z + cx0
+        vi = cy0 - fy * y / z
         # constant velocity along the ray: a point that moved in disparity last frame is
         # expected to move as much again
         di = (fxb / z - doffs) + climb[i]
@@ -1961,20 +2006,32 @@ def _carry_over(pts, fitness, obstacle, climb, fx, fy, cx0, cy0, half_b, fxb, do
     return out
 
 
-def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int) -> np.ndarray:
+_EYE4 = np.eye(4)
+
+
+def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int, *,
+                     T_world_rig=None, T_world_rig_prev=None) -> np.ndarray:
     """Where the bacteria of the last frame start the next one: ``(K, 3)`` ``(u, v, d)``.
 
-    The last frame's reported points (``(N, 3)`` in the rig frame of the new frame), projected
-    into the left image, their disparity moved on by the last frame's climb ``climb_px``
-    (constant velocity along the ray); those in view are shared out among the obstacles
-    (``obstacle`` ids, ``-1`` none), fittest first within each, round robin, so a large
-    obstacle cannot crowd out the few points just found on a new one; at most ``n_max``.
+    The last frame's reported points (``(N, 3)`` in the rig frame of the new frame, or of the
+    last frame when both poses are given: they are then moved by the rig's motion, the
+    ``(4, 4)`` rigid poses ``T_world_rig_prev`` of the last frame and ``T_world_rig`` of the
+    new one), projected into the left image, their disparity moved on by the last frame's
+    climb ``climb_px`` (constant velocity along the ray); those in view are shared out among
+    the obstacles (``obstacle`` ids, ``-1`` none), fittest first within each, round robin, so
+    a large obstacle cannot crowd out the few points just found on a new one; at most ``n_max``.
     """
     pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
+    moved = T_world_rig is not None and T_world_rig_prev is not None
+    T_new = np.ascontiguousarray(T_world_rig, dtype=np.float64) if moved else _EYE4
+    T_prev = np.ascontiguousarray(T_world_rig_prev, dtype=np.float64) if moved else _EYE4
+    if T_new.shape != (4, 4) or T_prev.shape != (4, 4):
+        raise ValueError(f"poses must be (4, 4) matrices, got {T_new.shape} and {T_prev.shape}")
     return _carry_over(pts, np.ascontiguousarray(fitness, dtype=np.float64),
                        np.ascontiguousarray(obstacle, dtype=np.int64), np.ascontiguousarray(climb_px, dtype=np.float64),
-                       float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0), float(0.5 * rig.baseline_m),
-                       float(rig.focal_baseline), float(rig.doffs), float(rig.width), float(rig.height), int(n_max))
+                       T_new, T_prev, moved, float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0),
+                       float(0.5 * rig.baseline_m), float(rig.focal_baseline), float(rig.doffs), float(rig.width),
+                       float(rig.height), int(n_max))
 
 
 def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
@@ -2042,12 +2099,13 @@ class EngineBuffers:
 
 def stats_dict(stats: np.ndarray) -> dict:
     """The engine's counters as a JSON-ready dict."""
-    return {"iterations": int(stats[ST_ITER]), "window_evaluations": int(stats[ST_EVALS]),
-            "max_quorum_bacteria": int(stats[ST_QUORUM]), "moved_to_group": int(stats[ST_TO_GROUP]),
-            "tumbles": int(stats[ST_TUMBLE]), "settled": int(stats[ST_SETTLED]),
-            "reported": int(stats[ST_REPORTED]), "carried_over": int(stats[ST_SEEDED]),
-            "tracked": int(stats[ST_TRACKED]), "side_faces": int(stats[ST_SIDE]),
-            "repeat_rays": int(stats[ST_REPEAT]), "repeats_resolved": int(stats[ST_RESOLVED])}
+    s = stats.tolist()  # Python floats: int() of each is cheaper than of a numpy scalar
+    return {"iterations": int(s[ST_ITER]), "window_evaluations": int(s[ST_EVALS]),
+            "max_quorum_bacteria": int(s[ST_QUORUM]), "moved_to_group": int(s[ST_TO_GROUP]),
+            "tumbles": int(s[ST_TUMBLE]), "settled": int(s[ST_SETTLED]),
+            "reported": int(s[ST_REPORTED]), "carried_over": int(s[ST_SEEDED]),
+            "tracked": int(s[ST_TRACKED]), "side_faces": int(s[ST_SIDE]),
+            "repeat_rays": int(s[ST_REPEAT]), "repeats_resolved": int(s[ST_RESOLVED])}
 
 
 _NO_SEEDS = np.zeros((0, 3))

@@ -21,6 +21,8 @@ from .rig import StereoRig
 
 __all__ = ["locate", "Locator", "search_volume", "DEFAULT_DEPTH_RANGE_M"]
 
+_SEED_FIELD = EngineParams._fields.index("seed")
+
 #: Depth range of the search when neither the call nor the calibration gives one.
 DEFAULT_DEPTH_RANGE_M = (0.3, 3.0)
 #: With ``levels=None``, the coarsest pyramid level scans at most this many disparities.
@@ -170,6 +172,8 @@ class Locator:
         self._volume = None
         self._dv = None if self.config.vertical_offset_px == "auto" else int(self.config.vertical_offset_px)
         self._pyr: tuple[list, list] = ([], [])  # the pyramids' arrays, reused frame after frame
+        self._stream_src = self._stream_dv = None  # what the stream frames' parameters were made from
+        self._stream_fields: list = []
         self.reset()
 
     def _prepare(self, rig: StereoRig):
@@ -213,16 +217,19 @@ class Locator:
         t_ns : int, optional
             Timestamp of the frame, integer nanoseconds (kept in ``result.stats``).
         T_world_rig : (4, 4) float ndarray, optional
-            Pose of the rig in the world at this frame.
+            Pose of the rig in the world at this frame (rigid).
         """
         seeds = None
+        if T_world_rig is not None:
+            T_world_rig = np.asarray(T_world_rig, dtype=np.float64)
+            if T_world_rig.shape != (4, 4):
+                raise ValueError(f"T_world_rig must be a (4, 4) matrix, got shape {T_world_rig.shape}")
         if self._prev_points is not None and len(self._prev_points):
-            pts = self._prev_points
-            if T_world_rig is not None and self._prev_pose is not None:
-                T = np.linalg.inv(np.asarray(T_world_rig, dtype=np.float64)) @ self._prev_pose
-                pts = pts @ T[:3, :3].T + T[:3, 3]
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
-            seeds = carry_over_seeds(pts, self._prev_fitness, self._prev_obstacle, self._prev_dd, self.rig, n_max)
+            # moved by the rig's motion (inside the kernel: the last frame's points, into the
+            # world by its pose and out of it by this frame's)
+            seeds = carry_over_seeds(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
+                                     self.rig, n_max, T_world_rig=T_world_rig, T_world_rig_prev=self._prev_pose)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
@@ -231,10 +238,26 @@ class Locator:
         self._prev_fitness = res.fitness.copy()
         self._prev_obstacle = np.asarray(res.obstacle).copy()
         self._prev_dd = self._last_climb.copy()
-        self._prev_pose = None if T_world_rig is None else np.asarray(T_world_rig, dtype=np.float64).copy()
+        self._prev_pose = None if T_world_rig is None else T_world_rig.copy()
         if t_ns is not None:
             res.stats["t_ns"] = int(t_ns)
         return res
+
+    def _stream_params(self, params: EngineParams, frame_seed: int) -> EngineParams:
+        """``params`` for a frame of a stream: the frame's seed, the entry immigrants, the
+        stream's iterations and the vertical offset once known. All but the seed are kept from
+        frame to frame (a namedtuple's ``_replace`` of every field costs tens of microseconds
+        on the cold caches a frame starts with)."""
+        if self._stream_src is not params or self._stream_dv != self._dv:
+            cfg = self.config
+            iterations = cfg.iterations if cfg.stream_iterations is None else cfg.stream_iterations
+            fixed = params._replace(p_entry=float(cfg.entry_immigration), iterations=int(iterations))
+            if self._dv is not None:
+                fixed = fixed._replace(dv=self._dv)
+            self._stream_fields = list(fixed)
+            self._stream_src, self._stream_dv = params, self._dv
+        self._stream_fields[_SEED_FIELD] = frame_seed
+        return EngineParams._make(self._stream_fields)
 
     def locate(self, left: np.ndarray, right: np.ndarray) -> LocateResult:
         """Locate the obstacles in one rectified pair (see :func:`quorumstereo.locate`).
@@ -249,9 +272,7 @@ class Locator:
         params, volume, buf = self._prepare(rig)
         cfg = self.config
         if frame_seed is not None:  # a frame of a stream: some immigrants watch where obstacles enter
-            params = params._replace(seed=int(frame_seed), p_entry=float(cfg.entry_immigration),
-                                     iterations=int(cfg.iterations if cfg.stream_iterations is None
-                                                    else cfg.stream_iterations))
+            params = self._stream_params(params, int(frame_seed))
         if cfg.engine == "bacteria":
             # grey and pyramid in one pass over each image, into the arrays of the last frame
             pl = grey_pyramid(il, params.levels, name="left image", out=self._pyr[0])
@@ -261,7 +282,7 @@ class Locator:
             if self._dv is None:  # vertical_offset_px="auto": measured on the first frame
                 run_colony(pl, pr, params, buf, seeds)
                 self._dv = estimate_vertical_offset(gl, gr, buf, params, max_offset_px=cfg.max_vertical_offset_px)
-            run_colony(pl, pr, params._replace(dv=self._dv), buf, seeds)
+            run_colony(pl, pr, params if params.dv == self._dv else params._replace(dv=self._dv), buf, seeds)
         else:
             gl = il if il.ndim == 2 else to_grey(il, name="left image")
             gr = ir if ir.ndim == 2 else to_grey(ir, name="right image")
