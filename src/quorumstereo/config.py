@@ -96,8 +96,11 @@ class LocatorConfig:
         ends the run when at most ``stop_fraction`` of the bacteria are still slow).
     stream_iterations : int or None
         The same for a frame of a stream (:meth:`Locator.update`), where the colony carried over
-        has gathered on the frames before; ``None``: ``iterations``. 2 by default: on rendered
-        dev sequences the third round changed no tracking figure and cost 0.2-0.3 ms a frame.
+        has gathered on the frames before; ``None``: ``iterations``. 1 by default: on the four
+        rendered dev sequences of seeds 2-9 the second round changed no tracking target (new
+        obstacles found within 2 frames, ids kept in every frame, distance error 0.02-0.09%,
+        velocity error 0.01-0.04 m/s) and cost 0.15-0.35 ms a frame (session 21; the third
+        round, session 7, changed nothing either and cost 0.2-0.3 ms).
     settle_fitness : float
         Fitness at which a bacterium has settled (stays where it is).
     quorum_radius_m : float
@@ -255,7 +258,7 @@ class LocatorConfig:
     repeat_budget: int = 32
     levels: int | None = None
     iterations: int = 4
-    stream_iterations: int | None = 2
+    stream_iterations: int | None = 1
     settle_fitness: float = 0.4
     quorum_radius_m: float = 0.3
     quorum_threshold: int = 3
