@@ -475,3 +475,46 @@ def test_depth_sort_is_the_stable_argsort():
         got = order.copy()
         _sort_by_depth(got, work, m, np.zeros(n, np.int64))
         np.testing.assert_array_equal(got, want)
+
+
+def _silhouette_case(left_tex, right_tex, support_u, point_u, support_d=60.0):
+    """A vertical step at column 400|401 of an 800x600 image between two halves, a point at
+    ``point_u`` on row 300 at disparity 60 and, when given, another at ``support_u`` (disparity
+    ``support_d``); returns the point's column after :func:`quorumstereo.colony._own_silhouettes`."""
+    from quorumstereo.colony import STATE_REPORTED, _own_silhouettes
+    from quorumstereo.preprocess import grey_pyramid
+
+    rig = qs.StereoRig.seed()
+    rng = np.random.default_rng(3)
+    img = np.empty((600, 800), np.uint8)
+    img[:, :401] = 60 + (rng.integers(0, 40, (600, 401)) if left_tex else 0)
+    img[:, 401:] = 160 + (rng.integers(0, 40, (600, 399)) if right_tex else 0)
+    loc = qs.Locator(rig)
+    p, _, _ = loc._prepare(rig)
+    Lp = tuple(grey_pyramid(img, p.levels))
+    us = [point_u] + ([support_u] if support_u is not None else [])
+    m = len(us)
+    bu = np.array(us, float)
+    bv = np.full(m, 300.0)
+    bd = np.array([60.0, support_d][:m])
+    bstate = np.full(m, STATE_REPORTED, np.int64)
+    work = np.zeros((m, 11))
+    work[:, 5] = 0  # base level: full resolution
+    _own_silhouettes(Lp, p, bu, bv, bd, bstate, work, np.zeros((5, m)), m)
+    return bu[0]
+
+
+def test_a_point_beside_a_silhouette_moves_to_its_surfaces_side():
+    # the other point at its disparity lies left of the step: the surface is there
+    assert _silhouette_case(False, False, support_u=370, point_u=402) == 400
+    assert _silhouette_case(True, False, support_u=370, point_u=403) == 400
+    # on the right: a point left of the step moves to its right
+    assert _silhouette_case(False, False, support_u=430, point_u=399) == 401
+    assert _silhouette_case(False, True, support_u=430, point_u=398) == 401
+    # already on its surface's side, or nothing says which side: it stays
+    assert _silhouette_case(False, False, support_u=370, point_u=399) == 399
+    assert _silhouette_case(False, False, support_u=None, point_u=402) == 402
+    # a neighbour at another disparity (the far surface's) says nothing
+    assert _silhouette_case(False, False, support_u=370, point_u=402, support_d=58.0) == 402
+    # texture on both sides: no silhouette (the receptor tests judge such a point)
+    assert _silhouette_case(True, True, support_u=370, point_u=402) == 402

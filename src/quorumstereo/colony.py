@@ -85,7 +85,7 @@ EngineParams = namedtuple("EngineParams", [
     "stop_fraction", "seed", "consistency_px", "tumble_tries", "check_level", "receptor_half", "receptor_tol", "track_tol", "track_local", "track_near",
     "d_guard", "use_floor", "floor_y", "floor_tol", "p_recruit", "unique_half", "floor_skip", "floor_slope", "repel", "flat_std", "edge_recruit",
     "p_entry", "entry_strip", "receptor_half_u", "base_max", "side_probes", "side_similarity",
-    "faint_min", "faint_similarity", "repeats",
+    "faint_min", "faint_similarity", "repeats", "own_edges",
 ])
 
 #: Faint surfaces (``faint_min``) are sensed only when the top level is this coarse: its
@@ -1560,10 +1560,11 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
     ``work`` is an ``(agents, 11)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
-    4 neighbour count, 5 near-quorum flag, 6-7 the ray's disparity range in the volume, 8 how
-    far (px, signed) a carried-over bacterium climbed from its predicted disparity (0 for others),
-    9 the pyramid level of its last whole-ray sensing (or of its repeat's resolution), 10 whether
-    its peak was chosen among a repeated texture's (:func:`_resolve_repeat`).
+    4 neighbour count, 5 near-quorum flag (from the final tests on, the base level), 6-7 the
+    ray's disparity range in the volume, 8 how far (px, signed) a carried-over bacterium climbed
+    from its predicted disparity (0 for others), 9 the pyramid level of its last whole-ray
+    sensing (or of its repeat's resolution), 10 whether its peak was chosen among a repeated
+    texture's (:func:`_resolve_repeat`).
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
     ``periodic``, a grid like it, marks the cells where a repeated texture's resolution walked
@@ -1773,6 +1774,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     n_settled = 0
     n_rep = 0
     for i in range(m):
+        work[i, 5] = 0.0  # from here on: the base level (for the silhouettes' pass)
         if work[i, 3] == 0.0:
             bstate[i] = STATE_UNSETTLED
             continue
@@ -1782,6 +1784,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
         s1 = bsim[i]
         # the finest level with texture here (not finer than the level it sensed its ray on)
         b = min(_base_level(Lp, bu[i], bv[i], p)[0], int(work[i, 9]))
+        work[i, 5] = b
         if bstate[i] != STATE_SEEDED:  # seeded bacteria already climbed to their base level
             for lev in range(int(work[i, 9]) - 1, b - 1, -1):
                 d, s1, c = _climb(Lp, Rp, lev, bu[i], bv[i], d, p, scratch, acc, stats)
@@ -1827,6 +1830,85 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     # 5. side faces
     _side_faces(Lp, Rp, p, bu, bv, bd, bsim, bfit, bstate, work, stats, iwork, fwork, cover, small, scratch, acc)
     stats[ST_REPORTED] += stats[ST_SIDE]
+    if p.own_edges:
+        _own_silhouettes(Lp, p, bu, bv, bd, bstate, work, fwork, m)
+
+
+#: Least grey step (mean over its three rows) that :func:`_own_silhouettes` takes for a
+#: silhouette, and the standard deviation (grey levels) below which a side of it is flat
+#: (``flat_receptor_std`` when set).
+EDGE_STEP = 8.0
+SILHOUETTE_FLAT_STD = 3.0
+
+
+@njit(cache=True, nogil=True, _nrt=False)
+def _own_silhouettes(Lp, p, bu, bv, bd, bstate, work, fwork, m):
+    """Put each reported point beside a silhouette on the side of the surface it belongs to.
+
+    A vertical grey step with a flat side (a box's silhouette before a plain floor or wall, or
+    a plain box's before anything) matches at the disparity of the surface it bounds, but
+    nothing local says on which side that surface lies: a point whose window holds the step
+    may sit a pixel or a few on the farther side, a point of the box in 3D but a pixel of the
+    floor in the image. The side is the one where the nearest other point at its disparity
+    (within 1.5 px, and 0.5 m across, 0.3 m up or down) lies, beyond the step: the rest of
+    the surface, or across a plain box its other silhouette and its creases. A point on the
+    other side moves to the column next to the step on that side (the step: the largest
+    along its row and the two beside it, within the reach of its window on the level its
+    receptors were tested on). A point with no such neighbour stays (a lone crease between
+    two plain faces has the surface on both sides).
+    """
+    L0 = Lp[0]
+    H, W = L0.shape
+    new_u = fwork[0]
+    fs = p.flat_std if p.flat_std > 0.0 else SILHOUETTE_FLAT_STD
+    fv = fs * fs
+    for i in range(m):
+        new_u[i] = bu[i]
+        if bstate[i] != STATE_REPORTED:
+            continue
+        lev = max(p.check_level, int(work[i, 5]))  # its base level (step 4 of the colony)
+        r = p.r_fine if lev == 0 else max(p.r_coarse, p.r_fine >> lev)
+        reach = (r + 1) << lev
+        u = int(round(bu[i]))
+        v = int(round(bv[i]))
+        if u - reach - 8 < 0 or u + reach + 8 > W - 1 or v < 3 or v > H - 4:
+            continue
+        best = -1.0
+        c = u
+        for k in range(u - reach, u + reach):
+            g = 0.0
+            for j in range(-1, 2):
+                g += abs(float(L0[v + j, k + 1]) - float(L0[v + j, k]))
+            if g > best:
+                best = g
+                c = k
+        if best < 3.0 * EDGE_STEP:
+            continue
+        # the two sides of the step, 7x7 windows just beyond it
+        if not (_window_var(L0, c - 3, v, 3) < fv or _window_var(L0, c + 4, v, 3) < fv):
+            continue
+        z = p.fxb / max(bd[i] + p.doffs, 1e-9)
+        ru = 0.5 * p.fx / z
+        rv = 0.3 * p.fy / z
+        left = 1e30
+        right = 1e30
+        for j in range(m):
+            if j == i or bstate[j] != STATE_REPORTED or abs(bd[j] - bd[i]) > 1.5 or abs(bv[j] - bv[i]) > rv:
+                continue
+            du = bu[j] - (c + 0.5)
+            if 3.0 < du <= ru:
+                right = min(right, du)
+            elif -ru <= du < -3.0:
+                left = min(left, -du)
+        if left >= 1e30 and right >= 1e30:
+            continue  # nothing says (a lone crease, or a lone silhouette)
+        if right < left:
+            if u <= c:
+                new_u[i] = c + 1.0
+        elif u > c:
+            new_u[i] = float(c)
+    for i in range(m):
+        bu[i] = new_u[i]
 
 
 @njit(cache=True, nogil=True, _nrt=False)

@@ -119,6 +119,15 @@ class LocatorConfig:
         straight edge between flat regions (a crease between two plain faces of a box, a pole
         before a plain wall) calls recruits along the edge, where the only texture is,
         instead of anywhere around it.
+    silhouette_sides : bool
+        A reported point whose window holds a vertical grey step with a flat side (a box's
+        silhouette before a plain floor or wall) matches at the disparity of the surface the
+        step bounds, but may lie a few pixels on the farther side of it: it moves to the side
+        where the nearest other point at its disparity lies
+        (:func:`quorumstereo.colony._own_silhouettes`). Three sets of 60 rendered dev scenes
+        (seeds 97-99): acc5 0.9900 -> 0.9902, 0.9912 -> 0.9917, 0.9938 -> 0.9940, bad2
+        0.0228 -> 0.0226, 0.0174 -> 0.0169, 0.0116 -> 0.0114, the same boxes found and
+        phantoms (session 21).
     avoid_floor : bool
         In robot mode (mount height known), a bacterium resting on the floor counts as slow
         and moves on: the floor is no obstacle, so the colony gathers on what is.
@@ -269,6 +278,7 @@ class LocatorConfig:
     barren_repulsion: float = 2.0
     flat_receptor_std: float = 0.0
     edge_recruitment: bool = True
+    silhouette_sides: bool = True
     quorum_bonus: float = 0.25
     immigration: float = 0.3
     entry_immigration: float = 0.2

@@ -111,7 +111,8 @@ def _engine_params(rig: StereoRig, config: LocatorConfig, volume: SearchVolume) 
         side_similarity=float(config.side_similarity),
         faint_min=float(config.faint_texture_min) if config.engine == "bacteria" else 0.0,
         faint_similarity=float(config.faint_similarity),
-        repeats=int(config.repeat_budget) if config.engine == "bacteria" else 0)
+        repeats=int(config.repeat_budget) if config.engine == "bacteria" else 0,
+        own_edges=bool(config.silhouette_sides) and config.engine == "bacteria")
 
 
 def estimate_vertical_offset(grey_left: np.ndarray, grey_right: np.ndarray, buffers: EngineBuffers,
