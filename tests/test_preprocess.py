@@ -4,7 +4,7 @@ import cv2
 import numpy as np
 import pytest
 
-from quorumstereo.preprocess import ImageError, build_pyramid, checked_pair, grey_pyramid, to_grey
+from quorumstereo.preprocess import ImageError, build_pyramid, checked_pair, grey_pyramid, grey_pyramid_pair, to_grey
 from quorumstereo.rig import StereoRig
 
 
@@ -35,6 +35,24 @@ def test_grey_pyramid_matches_opencv(shape, levels):
     # the grey path
     for pyr in (grey_pyramid(want[0], levels), build_pyramid(want[0], levels)):
         assert all(np.array_equal(a, b) for a, b in zip(pyr, want))
+
+
+def test_grey_pyramid_pair_is_each_images_pyramid():
+    rng = np.random.default_rng(7)
+    out = ([], [])
+    frames = [[rng.integers(0, 256, (97, 130, 3), dtype=np.uint8) for _ in range(2)] for _ in range(2)]
+    frames.append([to_grey(frames[0][0]), frames[0][1]])  # a grey left image: each on its own
+    frames.append([rng.integers(0, 256, (64, 96, 3), dtype=np.uint8) for _ in range(2)])  # another size
+    for left, right in frames:  # the first call makes the arrays, the second writes into them
+        pl, pr = grey_pyramid_pair(left, right, 2, out=out)
+        for got, img in ((pl, left), (pr, right)):
+            want = _opencv_pyramid(img, 2)
+            assert [g.shape for g in got] == [w.shape for w in want]
+            for g, w in zip(got, want):
+                np.testing.assert_array_equal(g, w)
+    assert out[1][0].shape == (64, 96)
+    with pytest.raises(ImageError, match="too small for 4 pyramid levels"):
+        grey_pyramid_pair(*frames[-1], 4, out=out)
 
 
 def test_grey_pyramid_every_colour_and_views():

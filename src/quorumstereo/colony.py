@@ -2071,20 +2071,23 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
         rank[a] = seen[g]
         seen[g] += 1
         r_max = max(r_max, rank[a])
-    # round robin: every obstacle's fittest, then every obstacle's second, ... (stable)
+    # round robin: every obstacle's fittest, then every obstacle's second, ... (stable: a
+    # counting sort by rank, in order of fitness within a rank)
     m = min(n_max, nk)
     out = np.empty((m, 3))
-    k = 0
+    first = np.zeros(r_max + 2, np.int64)
+    for a in range(nk):
+        first[rank[a] + 1] += 1
     for r in range(r_max + 1):
-        for a in range(nk):
-            if k >= m:
-                break
-            if rank[a] == r:
-                j = by_fit[a]
-                out[k, 0] = u[j]
-                out[k, 1] = v[j]
-                out[k, 2] = d[j]
-                k += 1
+        first[r + 1] += first[r]
+    for a in range(nk):
+        k = first[rank[a]]
+        first[rank[a]] = k + 1
+        if k < m:
+            j = by_fit[a]
+            out[k, 0] = u[j]
+            out[k, 1] = v[j]
+            out[k, 2] = d[j]
     return out
 
 

@@ -15,7 +15,7 @@ from .colony import EngineBuffers, EngineParams, carry_over_seeds, gather_report
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .obstacles import group_obstacles
-from .preprocess import checked_pair, grey_pyramid, to_grey
+from .preprocess import checked_pair, grey_pyramid_pair, to_grey
 from .result import LocateResult, SearchVolume
 from .rig import StereoRig
 
@@ -276,8 +276,7 @@ class Locator:
             params = self._stream_params(params, int(frame_seed))
         if cfg.engine == "bacteria":
             # grey and pyramid in one pass over each image, into the arrays of the last frame
-            pl = grey_pyramid(il, params.levels, name="left image", out=self._pyr[0])
-            pr = grey_pyramid(ir, params.levels, name="right image", out=self._pyr[1])
+            pl, pr = grey_pyramid_pair(il, ir, params.levels, out=self._pyr)
             gl, gr = pl[0], pr[0]
             t1 = time.perf_counter()  # preprocess: checks, grey and pyramid
             if self._dv is None:  # vertical_offset_px="auto": measured on the first frame

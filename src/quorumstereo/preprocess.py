@@ -6,8 +6,8 @@ Grey is OpenCV's ``COLOR_BGR2GRAY`` (ITU-R BT.601 weights in 15-bit fixed point:
 ``(3735 B + 19235 G + 9798 R + 2**14) >> 15``), and each pyramid level is the 2x2 mean of the
 one below, rounded half up (``cv2.INTER_AREA`` at exactly half size). :func:`grey_pyramid`
 computes both in one pass over a colour image (a compiled kernel,
-:func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and the levels are made
-from rows still in the cache. Its output is bit for bit what OpenCV's ``cvtColor`` and
+:func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and each row of level 1
+is made from the two grey rows just written. Its output is bit for bit what OpenCV's ``cvtColor`` and
 ``resize`` give (``test_grey_pyramid_matches_opencv``); :func:`build_pyramid` is it on a grey image.
 """
 
@@ -139,40 +139,52 @@ def _grey_row(src, dst, n):
 @njit(cache=True, nogil=True, boundscheck=False)
 def _half_row(a, b, out, n):
     """``out[:n]``: 2x2 means, rounded half up, of the rows ``a`` and ``b`` (length >= 2 n)."""
-    for x in range(n):
-        out[x] = np.uint8((np.int32(a[2 * x]) + a[2 * x + 1] + b[2 * x] + b[2 * x + 1] + 2) >> 2)
+    for x in range(n):  # 16-bit sums: the loop vectorises
+        out[x] = np.uint8((np.uint16(a[2 * x]) + np.uint16(a[2 * x + 1]) + np.uint16(b[2 * x])
+                           + np.uint16(b[2 * x + 1]) + np.uint16(2)) >> np.uint16(2))
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
-def _halve_rows(levels, k, y):
-    """Row ``y`` of level ``k`` was just written: make the rows of the levels above it that
-    it completes (a level with no rows is where the pyramid ends)."""
-    while k + 1 < len(levels) and y & 1:
-        up = levels[k + 1]
-        y1 = y >> 1
-        if y1 >= up.shape[0]:
-            return
-        _half_row(levels[k][y - 1], levels[k][y], up[y1], up.shape[1])
-        k += 1
-        y = y1
+def _upper_levels(levels, first):
+    """Each ``levels[k]`` for ``k > first``: the 2x2 means of ``levels[k - 1]``."""
+    for k in range(first + 1, len(levels)):
+        lo = levels[k - 1]
+        up = levels[k]
+        for y in range(up.shape[0]):
+            _half_row(lo[2 * y], lo[2 * y + 1], up[y], up.shape[1])
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
 def _grey_pyramid_bgr(bgr, levels):
     """Grey of the C-contiguous ``(H, W, 3)`` uint8 ``bgr`` into ``levels[0]`` ``(H, W)``, and
-    each ``levels[k]`` ``(H >> k, W >> k)`` the 2x2 means of ``levels[k - 1]``, in one pass."""
+    each ``levels[k]`` ``(H >> k, W >> k)`` the 2x2 means of ``levels[k - 1]``, in one pass:
+    each row of level 1 is made from the two grey rows just written (still in the cache)."""
     g0 = levels[0]
     H, W = g0.shape
-    for y in range(H):
-        _grey_row(bgr[y].reshape(-1), g0[y], W)
-        _halve_rows(levels, 0, y)
+    y = 0
+    if len(levels) > 1:
+        l1 = levels[1]
+        for y1 in range(l1.shape[0]):
+            _grey_row(bgr[y].reshape(-1), g0[y], W)
+            _grey_row(bgr[y + 1].reshape(-1), g0[y + 1], W)
+            _half_row(g0[y], g0[y + 1], l1[y1], l1.shape[1])
+            y += 2
+    for yy in range(y, H):  # the rows no level-1 row takes (the last of an odd height)
+        _grey_row(bgr[yy].reshape(-1), g0[yy], W)
+    _upper_levels(levels, 1)
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _grey_pyramid_bgr_pair(bgr_left, levels_left, bgr_right, levels_right):
+    """:func:`_grey_pyramid_bgr` of both images of a pair, in one call."""
+    _grey_pyramid_bgr(bgr_left, levels_left)
+    _grey_pyramid_bgr(bgr_right, levels_right)
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
 def _pyramid_grey(levels):
     """Levels ``1..`` of ``levels`` from ``levels[0]`` (grey), as :func:`_grey_pyramid_bgr`."""
-    for y in range(levels[0].shape[0]):
-        _halve_rows(levels, 0, y)
+    _upper_levels(levels, 0)
 
 
 def _fast_bgr(a: np.ndarray) -> bool:
@@ -246,3 +258,29 @@ def grey_pyramid(image: np.ndarray, levels: int, *, name: str = "image",
     pyr = [a] + out[1:]
     _pyramid_grey(tuple(pyr))
     return pyr
+
+
+def grey_pyramid_pair(left: np.ndarray, right: np.ndarray, levels: int, *,
+                      out: tuple[list, list]) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """:func:`grey_pyramid` of both images of a pair (``out``: the two lists of arrays to write
+    into, kept from call to call), in one compiled call when both are colour images of one
+    size whose arrays are already there: what a stream's frames are.
+
+    Examples
+    --------
+    >>> import numpy as np
+    >>> rng = np.random.default_rng(0)
+    >>> a, b = (rng.integers(0, 256, (64, 80, 3), dtype=np.uint8) for _ in range(2))
+    >>> pl, pr = grey_pyramid_pair(a, b, 2, out=([], []))
+    >>> [level.shape for level in pr]
+    [(64, 80), (32, 40), (16, 20)]
+    """
+    ol, orr = out
+    if (_fast_bgr(left) and _fast_bgr(right) and left.shape == right.shape and len(ol) == levels + 1
+            and len(orr) == levels + 1 and left.flags.c_contiguous and right.flags.c_contiguous
+            and ol[0].shape == left.shape[:2] and orr[0].shape == left.shape[:2]):
+        # the levels above the first follow from its shape (grey_pyramid made them)
+        _grey_pyramid_bgr_pair(left, tuple(ol), right, tuple(orr))
+        return list(ol), list(orr)
+    return (grey_pyramid(left, levels, name="left image", out=ol),
+            grey_pyramid(right, levels, name="right image", out=orr))
