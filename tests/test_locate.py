@@ -9,7 +9,7 @@ import pytest
 import quorumstereo as qs
 from quorumstereo.config import LocatorConfig
 from quorumstereo.evaluation import score_points
-from quorumstereo.preprocess import ImageError
+from quorumstereo.preprocess import ImageError, to_grey
 from quorumstereo.synth import CameraEffects, Floor, Scene, Texture, box_scene, render_pair
 
 
@@ -439,7 +439,7 @@ def test_coarse_texture_is_matched_on_a_coarser_level(rig, box12):
     # colony finds it, at the accuracy the docs claim for every point
     from quorumstereo.kernels import sobel_texture
 
-    grey = box12.left if box12.left.ndim == 2 else cv2.cvtColor(box12.left, cv2.COLOR_BGR2GRAY)
+    grey = to_grey(box12.left)  # the colony's grey
     runs = {b: [qs.locate(box12.left, box12.right, rig, seed=s, base_levels=b) for s in range(3)] for b in (0, 2)}
     smooth = {}  # correct points where the full-resolution texture fails the gate
     for b, rs in runs.items():

@@ -8,9 +8,15 @@ from quorumstereo.preprocess import ImageError, build_pyramid, checked_pair, gre
 from quorumstereo.rig import StereoRig
 
 
+def _numpy_grey(bgr):
+    """The slow, obvious version of the grey: BT.601 in 8-bit fixed point."""
+    b, g, r = (bgr[..., c].astype(np.int64) for c in range(3))
+    return ((29 * b + 150 * g + 77 * r + 128) >> 8).astype(np.uint8)
+
+
 def _opencv_pyramid(bgr, levels):
-    """The slow, obvious version: OpenCV's grey, then INTER_AREA halving of the even part."""
-    g = cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY) if bgr.ndim == 3 else bgr
+    """The slow, obvious version: the grey above, then OpenCV's INTER_AREA halving of the even part."""
+    g = _numpy_grey(bgr) if bgr.ndim == 3 else bgr
     out = [g]
     for _ in range(levels):
         h, w = out[-1].shape[0] // 2, out[-1].shape[1] // 2
@@ -20,7 +26,7 @@ def _opencv_pyramid(bgr, levels):
 
 @pytest.mark.parametrize("shape", [(600, 800), (61, 83), (130, 97)])
 @pytest.mark.parametrize("levels", [0, 1, 3])
-def test_grey_pyramid_matches_opencv(shape, levels):
+def test_grey_pyramid_matches_the_formula_and_opencv(shape, levels):
     rng = np.random.default_rng(shape[0] * 10 + levels)
     bgr = rng.integers(0, 256, (*shape, 3), dtype=np.uint8)
     if levels == 3 and min(shape) < 64:
@@ -32,6 +38,9 @@ def test_grey_pyramid_matches_opencv(shape, levels):
     assert [g.shape for g in got] == [w.shape for w in want]
     for g, w in zip(got, want):
         np.testing.assert_array_equal(g, w)
+    # within one grey level of OpenCV's own conversion
+    diff = np.abs(got[0].astype(int) - cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY).astype(int))
+    assert diff.max() == 1 and 0.05 < np.mean(diff) < 0.25
     # the grey path
     for pyr in (grey_pyramid(want[0], levels), build_pyramid(want[0], levels)):
         assert all(np.array_equal(a, b) for a, b in zip(pyr, want))
@@ -61,7 +70,11 @@ def test_grey_pyramid_every_colour_and_views():
     cols = [np.stack([v, np.full(256, a, np.uint8), np.full(256, b, np.uint8)], axis=1)[:, perm]
             for a in (0, 127, 255) for b in (0, 128, 255) for perm in ([0, 1, 2], [1, 0, 2], [2, 1, 0])]
     img = np.concatenate(cols).reshape(-1, 64, 3)
-    np.testing.assert_array_equal(grey_pyramid(img, 0)[0], cv2.cvtColor(img, cv2.COLOR_BGR2GRAY))
+    np.testing.assert_array_equal(grey_pyramid(img, 0)[0], _numpy_grey(img))
+    # to_grey gives the same grey, BGRA too (its alpha dropped)
+    np.testing.assert_array_equal(to_grey(img), _numpy_grey(img))
+    bgra = np.concatenate([img, np.full(img.shape[:2] + (1,), 7, np.uint8)], axis=2)
+    np.testing.assert_array_equal(to_grey(bgra), _numpy_grey(img))
     # a non-contiguous view (the left half of a side-by-side frame) and a read-only grey image
     rng = np.random.default_rng(3)
     sbs = rng.integers(0, 256, (120, 320, 3), dtype=np.uint8)

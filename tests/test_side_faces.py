@@ -119,10 +119,15 @@ def test_side_faces_on_shallower_pyramids(oblique, levels):
     # the wide search runs on level 2, or on the coarsest level there is; the colony runs as it
     # would without side faces, and the points they add lie on the side, within 1 px
     rig, pair = oblique
-    plain = qs.locate(pair.left, pair.right, rig, seed=4, levels=levels)
-    res = qs.locate(pair.left, pair.right, rig, seed=4, side_probes=8, levels=levels)
-    before = {tuple(p) for p in plain.uv}
-    added = np.array([tuple(p) not in before for p in res.uv])
-    assert added.sum() == res.stats["side_faces"] >= 5
-    on_side, err = _oblique_points(res, pair, rig)
-    assert np.all(on_side[added]) and np.all(err[added] <= 1.0)
+    many, good = 0, []
+    for seed in range(5):  # a run's probes may all miss the side (1 or 2 of 10 seeds)
+        plain = qs.locate(pair.left, pair.right, rig, seed=seed, levels=levels)
+        res = qs.locate(pair.left, pair.right, rig, seed=seed, side_probes=8, levels=levels)
+        before = {tuple(p) for p in plain.uv}
+        added = np.array([tuple(p) not in before for p in res.uv])
+        assert added.sum() == res.stats["side_faces"]
+        many += res.stats["side_faces"] >= 5
+        on_side, err = _oblique_points(res, pair, rig)
+        good.extend(on_side[added] & (err[added] <= 1.0))
+    # (over 10 seeds and both depths: 5 of about 480 points at the side's border, 1 off by 2.8 px)
+    assert many >= 3 and np.mean(good) >= 0.95

@@ -2,13 +2,16 @@
 
 Images are what ``cv2.imread`` returns: ``(H, W)`` uint8 grey or ``(H, W, 3)`` uint8 BGR.
 
-Grey is OpenCV's ``COLOR_BGR2GRAY`` (ITU-R BT.601 weights in 15-bit fixed point:
-``(3735 B + 19235 G + 9798 R + 2**14) >> 15``), and each pyramid level is the 2x2 mean of the
-one below, rounded half up (``cv2.INTER_AREA`` at exactly half size). :func:`grey_pyramid`
-computes both in one pass over a colour image (a compiled kernel,
-:func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and each row of level 1
-is made from the two grey rows just written. Its output is bit for bit what OpenCV's ``cvtColor`` and
-``resize`` give (``test_grey_pyramid_matches_opencv``); :func:`build_pyramid` is it on a grey image.
+Grey is ITU-R BT.601 luma in 8-bit fixed point, ``(29 B + 150 G + 77 R + 128) >> 8``: within one
+grey level of OpenCV's ``COLOR_BGR2GRAY`` (15-bit weights; 13 % of random colours differ by one)
+and cheaper: the sum fits 16 bits, so the compiled loop works on 16 pixels at once (0.13 instead
+of 0.22 ms an 800x600 image here, the same work OpenCV's conversion takes 0.21 ms for).
+Each pyramid level is the 2x2 mean of the one below, rounded half up (``cv2.INTER_AREA`` at
+exactly half size). :func:`grey_pyramid` computes both in one pass over a colour image (a
+compiled kernel, :func:`_grey_pyramid_bgr`): the colour image is read once, from memory, and
+each row of level 1 is made from the two grey rows just written. :func:`to_grey` gives the same
+grey; a grey image goes in as it is, so the levels are then bit for bit OpenCV's ``resize``
+(``test_grey_pyramid_matches_the_formula_and_opencv``); :func:`build_pyramid` is it on a grey image.
 """
 
 from __future__ import annotations
@@ -52,7 +55,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
 
 
 def to_grey(image: np.ndarray, *, name: str = "image") -> np.ndarray:
-    """Convert an ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8 image to contiguous ``(H, W)`` uint8 grey."""
+    """Convert an ``(H, W)`` grey or ``(H, W, 3)`` BGR uint8 image to contiguous ``(H, W)`` uint8
+    grey (the module's weights; ``(H, W, 4)`` BGRA, 16-bit and float images too)."""
     a = np.asarray(image)
     if a.size == 0 or a.ndim not in (2, 3):
         raise ImageError(f"{name}: expected an (H, W) or (H, W, 3) image, got shape {a.shape}")
@@ -69,10 +73,10 @@ def to_grey(image: np.ndarray, *, name: str = "image") -> np.ndarray:
     if a.ndim == 3:
         if a.shape[2] == 1:
             a = a[:, :, 0]
-        elif a.shape[2] == 3:
-            a = cv2.cvtColor(a, cv2.COLOR_BGR2GRAY)
-        elif a.shape[2] == 4:
-            a = cv2.cvtColor(a, cv2.COLOR_BGRA2GRAY)
+        elif a.shape[2] in (3, 4):  # BGR, or BGRA whose alpha is dropped
+            bgr = np.ascontiguousarray(a[:, :, :3])
+            a = np.empty(bgr.shape[:2], np.uint8)
+            _grey_image(bgr, a)
         else:
             raise ImageError(f"{name}: expected 1, 3 or 4 channels, got {a.shape[2]}")
     return np.ascontiguousarray(a)
@@ -130,10 +134,18 @@ def build_pyramid(grey: np.ndarray, levels: int) -> list[np.ndarray]:
 
 @njit(cache=True, nogil=True, boundscheck=False)
 def _grey_row(src, dst, n):
-    """``dst[:n]`` = grey of the ``n`` BGR pixels of the flat row ``src`` (OpenCV's weights)."""
+    """``dst[:n]`` = grey of the ``n`` BGR pixels of the flat row ``src``: ``(29 B + 150 G + 77 R
+    + 128) >> 8`` (the sum fits 16 bits, so the loop works on 16 lanes at once)."""
     for i in range(n):
-        dst[i] = np.uint8((np.int32(src[3 * i]) * 3735 + np.int32(src[3 * i + 1]) * 19235
-                           + np.int32(src[3 * i + 2]) * 9798 + 16384) >> 15)
+        dst[i] = np.uint8((np.int32(src[3 * i]) * 29 + np.int32(src[3 * i + 1]) * 150
+                           + np.int32(src[3 * i + 2]) * 77 + 128) >> 8)
+
+
+@njit(cache=True, nogil=True, boundscheck=False)
+def _grey_image(bgr, out):
+    """``out`` ``(H, W)`` = grey of the C-contiguous ``(H, W, 3)`` uint8 ``bgr`` (:func:`_grey_row`)."""
+    for y in range(out.shape[0]):
+        _grey_row(bgr[y].reshape(-1), out[y], out.shape[1])
 
 
 @njit(cache=True, nogil=True, boundscheck=False)
