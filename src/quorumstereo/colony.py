@@ -2001,21 +2001,23 @@ def _reported(bu, bv, bfit, bstate, width, out):
 
 
 @njit(cache=True, nogil=True)
-def _gather(bu, bv, bd, bfit, bstate, work, width, p, idx, uv, disp, fit, pts, climb):
+def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, idx, uv, disp, fit, pts, climb):
     """The reported bacteria (one per pixel) as arrays: pixel, disparity, confidence in [0, 1],
-    rig-frame point and the signed climb of a carried-over bacterium; returns their number."""
+    rig-frame point (:func:`_xyz`, from the camera's ``fxb`` to ``cy0``: unboxing the whole
+    EngineParams costs a call several microseconds) and the signed climb of a carried-over
+    bacterium; returns their number."""
     n = _reported(bu, bv, bfit, bstate, width, idx)
-    xyz = np.empty(3)
     for k in range(n):
         i = idx[k]
-        uv[k, 0] = bu[i]
-        uv[k, 1] = bv[i]
-        disp[k] = bd[i]
+        u, v, d = bu[i], bv[i], bd[i]
+        uv[k, 0] = u
+        uv[k, 1] = v
+        disp[k] = d
         fit[k] = min(max(bfit[i], 0.0), 1.0)
-        _xyz(bu[i], bv[i], bd[i], p, xyz)
-        pts[k, 0] = xyz[0]
-        pts[k, 1] = xyz[1]
-        pts[k, 2] = xyz[2]
+        z = fxb / max(d + doffs, 1e-9)  # as _xyz
+        pts[k, 0] = (u - cx0) * z / fx - 0.5 * fxb / fx
+        pts[k, 1] = (cy0 - v) * z / fy
+        pts[k, 2] = z
         climb[k] = work[i, 8]
     return n
 
@@ -2129,7 +2131,7 @@ def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
     pts = np.empty((m, 3))
     climb = np.empty(m)
     n = _gather(buffers.bu, buffers.bv, buffers.bd, buffers.bfit, buffers.bstate, buffers.work, int(width),
-                params, idx, uv, disp, fit, pts, climb)
+                params.fxb, params.doffs, params.fx, params.fy, params.cx0, params.cy0, idx, uv, disp, fit, pts, climb)
     return uv[:n], disp[:n], fit[:n], pts[:n], climb[:n]
 
 
