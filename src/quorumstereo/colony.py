@@ -2116,9 +2116,13 @@ def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int
         raise ValueError(f"poses must be (4, 4) matrices, got {T_new.shape} and {T_prev.shape}")
     return _carry_over(pts, np.ascontiguousarray(fitness, dtype=np.float64),
                        np.ascontiguousarray(obstacle, dtype=np.int64), np.ascontiguousarray(climb_px, dtype=np.float64),
-                       T_new, T_prev, moved, float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0),
-                       float(0.5 * rig.baseline_m), float(rig.focal_baseline), float(rig.doffs), float(rig.width),
-                       float(rig.height), int(n_max))
+                       T_new, T_prev, moved, *carry_camera(rig), int(n_max))
+
+
+def carry_camera(rig) -> tuple[float, ...]:
+    """The rig's numbers :func:`_carry_over` takes after ``moved`` (a stream keeps them)."""
+    return (float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0), float(0.5 * rig.baseline_m),
+            float(rig.focal_baseline), float(rig.doffs), float(rig.width), float(rig.height))
 
 
 def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):

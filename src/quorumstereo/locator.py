@@ -11,7 +11,8 @@ import time
 
 import numpy as np
 
-from .colony import EngineBuffers, EngineParams, carry_over_seeds, gather_reported, run_colony, run_scan, stats_dict
+from .colony import (_EYE4, EngineBuffers, EngineParams, _carry_over, carry_camera, gather_reported, run_colony,
+                     run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .obstacles import group_obstacles
@@ -175,6 +176,7 @@ class Locator:
         self._pyr: tuple[list, list] = ([], [])  # the pyramids' arrays, reused frame after frame
         self._stream_src = self._stream_dv = None  # what the stream frames' parameters were made from
         self._stream_fields: list = []
+        self._carry_cam: tuple | None = None  # the rig's numbers the carry-over kernel takes
         self.reset()
 
     def _prepare(self, rig: StereoRig):
@@ -222,22 +224,28 @@ class Locator:
         """
         seeds = None
         if T_world_rig is not None:
-            T_world_rig = np.asarray(T_world_rig, dtype=np.float64)
+            T_world_rig = np.ascontiguousarray(T_world_rig, dtype=np.float64)
             if T_world_rig.shape != (4, 4):
                 raise ValueError(f"T_world_rig must be a (4, 4) matrix, got shape {T_world_rig.shape}")
         if self._prev_points is not None and len(self._prev_points):
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
             # moved by the rig's motion (inside the kernel: the last frame's points, into the
-            # world by its pose and out of it by this frame's)
-            seeds = carry_over_seeds(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
-                                     self.rig, n_max, T_world_rig=T_world_rig, T_world_rig_prev=self._prev_pose)
+            # world by its pose and out of it by this frame's). What carry_over_seeds does, on
+            # the arrays this class keeps (contiguous, of the kernel's types) and the rig's
+            # numbers kept once: its conversions cost more than the kernel after StereoBM
+            moved = T_world_rig is not None and self._prev_pose is not None
+            if self._carry_cam is None:
+                self._carry_cam = carry_camera(self.rig)
+            seeds = _carry_over(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
+                                T_world_rig if moved else _EYE4, self._prev_pose if moved else _EYE4, moved,
+                                *self._carry_cam, n_max)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
         res = self._run(left, right, seeds, frame_seed=(self.config.seed * 1_000_003 + self._frame_index) % 2**32)
         self._prev_points = res.points.copy()
         self._prev_fitness = res.fitness.copy()
-        self._prev_obstacle = np.asarray(res.obstacle).copy()
+        self._prev_obstacle = np.asarray(res.obstacle, dtype=np.int64).copy()
         self._prev_dd = self._last_climb.copy()
         self._prev_pose = None if T_world_rig is None else T_world_rig.copy()
         if t_ns is not None:
