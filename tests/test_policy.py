@@ -282,3 +282,53 @@ def test_the_heading_fan_is_fixed_in_the_world():
         free_goal.append(cmd.reason.distance_m)
     assert np.ptp(chosen) < 1e-6
     assert np.ptp(free_goal) < 1e-6  # the goal's own bearing is weighed, not its nearest fan heading
+
+
+def test_held_beside_a_point_it_curves_away_rather_than_stand_still():
+    # a 0.585 m passage, the robot 0.055 m from its left side (less than arc_margin_m), heading
+    # and goal straight ahead: the straight arc comes nearer the left side than allowed, the
+    # heading needs no turn. It used to stand there for ever (v = w = 0; dev room 103 #12, 15 s)
+    z = np.arange(-1.0, 2.0, 0.05)
+    left, right = np.c_[np.full_like(z, -0.255), z], np.c_[np.full_like(z, 0.33), z]
+    cfg = PolicyConfig()
+    cmd = decide(map_xz=np.vstack([left, right]), config=cfg, goal_bearing_rad=0.0, previous_heading_rad=0.0)
+    assert cmd.angular_rps < 0  # away from the left side, to the right
+    assert cmd.linear_mps >= 0 and cmd.reason.source == "map"
+    assert "away from it" in cmd.reason.text
+    mirrored = decide(map_xz=np.vstack([left * [-1, 1], right * [-1, 1]]), config=cfg,
+                      goal_bearing_rad=0.0, previous_heading_rad=0.0)
+    assert mirrored.angular_rps == pytest.approx(-cmd.angular_rps)
+    # the arc it drives keeps clear of both sides
+    from quorumstereo.policy import _arc_points
+
+    c = _arc_points(cmd.linear_mps, cmd.angular_rps, np.linspace(0.05, cfg.arc_horizon_s, 20))
+    pts = np.vstack([left, right])
+    assert np.hypot(c[:, None, 0] - pts[None, :, 0], c[:, None, 1] - pts[None, :, 1]).min() >= 0.5 * cfg.robot_width_m
+
+
+def test_a_robot_held_beside_a_wall_gets_on_down_the_passage():
+    # closed loop (unicycle, exact odometry) down the same passage, 2.5 m long, to a goal 1 m beyond
+    # its end: it gets there without touching either side
+    z = np.arange(-1.0, 2.5, 0.05)
+    walls = np.vstack([np.c_[np.full_like(z, -0.255), z], np.c_[np.full_like(z, 0.33), z]])  # world (x, z)
+    cfg = PolicyConfig(goal_xz_m=(0.04, 3.5))
+    pol = MotionPolicy(cfg)
+    x = zz = yaw = 0.0
+    dt = 1.0 / 15.0
+    least = math.inf
+    for k in range(450):
+        c, s = math.cos(yaw), math.sin(yaw)
+        T = np.eye(4)
+        T[:3, :3] = [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]
+        T[0, 3], T[2, 3] = x, zz
+        rel = walls - [x, zz]
+        rig = np.c_[rel @ [c, s], rel @ [-s, c]]
+        cmd = pol.command(map_xz=rig, T_world_rig=T, t_ns=int(round(k * dt * 1e9)))
+        if cmd.reason.kind == "goal_reached":
+            break
+        ym = yaw + 0.5 * cmd.angular_rps * dt
+        x, zz = x - cmd.linear_mps * dt * math.sin(ym), zz + cmd.linear_mps * dt * math.cos(ym)
+        yaw += cmd.angular_rps * dt
+        least = min(least, float(np.hypot(walls[:, 0] - x, walls[:, 1] - zz).min()))
+    assert cmd.reason.kind == "goal_reached"
+    assert least > 0.5 * cfg.robot_width_m

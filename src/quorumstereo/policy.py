@@ -1239,8 +1239,23 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
     v_arc, j_arc = _arc_safe_speed(xz, v, w, cfg)
     arc_cause = None
     if v_arc < v - 1e-12:
+        w_min = 0.3 * cfg.max_angular_rps
+        w_asked = w
+        if v_arc <= 0 and j_arc >= 0 and abs(w) < w_min:
+            # held back by a point beside it and not turning: such a command neither moves nor turns
+            # the robot, and the next frame gives it again (dev room 103 #12: 15 s standing still in a
+            # 0.63 m passage, a mapped point 0.26 m to its left). Curve away from the point instead,
+            # as gently as keeps the arc clear, else turn away from it in place
+            away = 1.0 if xz[j_arc, 0] >= 0 else -1.0  # a point on the right (x > 0): turn left
+            for share in (0.3, 0.6, 1.0):
+                v_try, _ = _arc_safe_speed(xz, v, away * share * cfg.max_angular_rps, cfg)
+                if v_try > 0:
+                    v_arc, w = v_try, away * share * cfg.max_angular_rps
+                    break
+            else:
+                w = away * w_min
         arc_cause = (int(tag[j_arc]) if j_arc >= 0 else TAG_POINT,
-                     float(math.hypot(*xz[j_arc])) if j_arc >= 0 else 0.0, v_arc, v)
+                     float(math.hypot(*xz[j_arc])) if j_arc >= 0 else 0.0, v_arc, v, w != w_asked)
         v = v_arc
 
     # the guard: nothing in the straight corridor within the stop distance lets it move forward
@@ -1287,8 +1302,10 @@ def _decide_xz(xz, tag, cfg: PolicyConfig, *, goal_bearing_rad=None, T_world_rig
                         obstacle_id=t if t >= 0 else None, source=_source(t), distance_m=d, heading_rad=theta,
                         gap_rad=gap, goal_bearing_rad=theta_goal)
     elif arc_cause is not None:
-        t, d, va, v0 = arc_cause
+        t, d, va, v0, away = arc_cause
         what = "stopping, turning in place" if va <= 0 else f"slowing to {100 * va / max(v0, 1e-9):.0f}%"
+        if away:
+            what += f" and {'curving' if va > 0 else 'turning'} {'left' if w > 0 else 'right'} away from it"
         reason = Reason("slow" if va > 0 else "stop",
                         f"{what}: the arc to heading {_deg(theta)} passes too near {_what(t)} ({d:.2f} m away)",
                         obstacle_id=t if t >= 0 else None, source=_source(t), distance_m=d, heading_rad=theta,
