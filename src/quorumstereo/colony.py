@@ -1053,10 +1053,15 @@ def _immigrant_pixel(Lp, Rp, margin, p, out4, scratch, acc, stats, barren):
 
 @njit(cache=True, nogil=True, inline="always")
 def _xyz(u, v, d, p, out3):
-    z = p.fxb / max(d + p.doffs, 1e-9)
-    out3[0] = (u - p.cx0) * z / p.fx - 0.5 * p.fxb / p.fx
-    out3[1] = (p.cy0 - v) * z / p.fy
-    out3[2] = z
+    """``out3`` = the rig-frame point of left pixel ``(u, v)`` at disparity ``d`` (:func:`_xyz_cam`)."""
+    out3[0], out3[1], out3[2] = _xyz_cam(u, v, d, p.fxb, p.doffs, p.fx, p.fy, p.cx0, p.cy0)
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _xyz_cam(u, v, d, fxb, doffs, fx, fy, cx0, cy0):
+    """``(x, y, z)`` of left pixel ``(u, v)`` at disparity ``d``, from the camera's numbers."""
+    z = fxb / max(d + doffs, 1e-9)
+    return (u - cx0) * z / fx - 0.5 * fxb / fx, (cy0 - v) * z / fy, z
 
 
 @njit(cache=True, nogil=True, _nrt=False)
@@ -2003,7 +2008,7 @@ def _reported(bu, bv, bfit, bstate, width, out):
 @njit(cache=True, nogil=True)
 def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, idx, uv, disp, fit, pts, climb):
     """The reported bacteria (one per pixel) as arrays: pixel, disparity, confidence in [0, 1],
-    rig-frame point (:func:`_xyz`, from the camera's ``fxb`` to ``cy0``: unboxing the whole
+    rig-frame point (:func:`_xyz_cam`, from the camera's ``fxb`` to ``cy0``: unboxing the whole
     EngineParams costs a call several microseconds) and the signed climb of a carried-over
     bacterium; returns their number."""
     n = _reported(bu, bv, bfit, bstate, width, idx)
@@ -2014,10 +2019,7 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0,
         uv[k, 1] = v
         disp[k] = d
         fit[k] = min(max(bfit[i], 0.0), 1.0)
-        z = fxb / max(d + doffs, 1e-9)  # as _xyz
-        pts[k, 0] = (u - cx0) * z / fx - 0.5 * fxb / fx
-        pts[k, 1] = (cy0 - v) * z / fy
-        pts[k, 2] = z
+        pts[k, 0], pts[k, 1], pts[k, 2] = _xyz_cam(u, v, d, fxb, doffs, fx, fy, cx0, cy0)
         climb[k] = work[i, 8]
     return n
 
@@ -2114,15 +2116,26 @@ def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int
     T_prev = np.ascontiguousarray(T_world_rig_prev, dtype=np.float64) if moved else _EYE4
     if T_new.shape != (4, 4) or T_prev.shape != (4, 4):
         raise ValueError(f"poses must be (4, 4) matrices, got {T_new.shape} and {T_prev.shape}")
-    return _carry_over(pts, np.ascontiguousarray(fitness, dtype=np.float64),
-                       np.ascontiguousarray(obstacle, dtype=np.int64), np.ascontiguousarray(climb_px, dtype=np.float64),
-                       T_new, T_prev, moved, *carry_camera(rig), int(n_max))
+    return carry_over_prepared(pts, np.ascontiguousarray(fitness, dtype=np.float64),
+                               np.ascontiguousarray(obstacle, dtype=np.int64),
+                               np.ascontiguousarray(climb_px, dtype=np.float64), carry_camera(rig), int(n_max),
+                               T_new if moved else None, T_prev if moved else None)
 
 
 def carry_camera(rig) -> tuple[float, ...]:
-    """The rig's numbers :func:`_carry_over` takes after ``moved`` (a stream keeps them)."""
+    """The rig's numbers :func:`carry_over_prepared` takes (a stream keeps them)."""
     return (float(rig.fx), float(rig.fy), float(rig.cx0), float(rig.cy0), float(0.5 * rig.baseline_m),
             float(rig.focal_baseline), float(rig.doffs), float(rig.width), float(rig.height))
+
+
+def carry_over_prepared(points_in_rig, fitness, obstacle, climb_px, camera: tuple, n_max: int,
+                        T_world_rig=None, T_world_rig_prev=None) -> np.ndarray:
+    """:func:`carry_over_seeds` on arrays already of the kernel's types (C-contiguous float64,
+    ``obstacle`` int64, poses ``(4, 4)`` float64 or ``None``) and ``camera`` from
+    :func:`carry_camera`, without checks or conversions: what a stream calls every frame."""
+    moved = T_world_rig is not None and T_world_rig_prev is not None
+    return _carry_over(points_in_rig, fitness, obstacle, climb_px, T_world_rig if moved else _EYE4,
+                       T_world_rig_prev if moved else _EYE4, moved, *camera, n_max)
 
 
 def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):

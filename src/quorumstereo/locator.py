@@ -11,7 +11,7 @@ import time
 
 import numpy as np
 
-from .colony import (_EYE4, EngineBuffers, EngineParams, _carry_over, carry_camera, gather_reported, run_colony,
+from .colony import (EngineBuffers, EngineParams, carry_camera, carry_over_prepared, gather_reported, run_colony,
                      run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
@@ -230,15 +230,13 @@ class Locator:
         if self._prev_points is not None and len(self._prev_points):
             n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
             # moved by the rig's motion (inside the kernel: the last frame's points, into the
-            # world by its pose and out of it by this frame's). What carry_over_seeds does, on
-            # the arrays this class keeps (contiguous, of the kernel's types) and the rig's
-            # numbers kept once: its conversions cost more than the kernel after StereoBM
-            moved = T_world_rig is not None and self._prev_pose is not None
+            # world by its pose and out of it by this frame's), on the arrays this class keeps
+            # (contiguous, of the kernel's types) and the rig's numbers kept once: the checks
+            # and conversions of carry_over_seeds cost more than the kernel after StereoBM
             if self._carry_cam is None:
                 self._carry_cam = carry_camera(self.rig)
-            seeds = _carry_over(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
-                                T_world_rig if moved else _EYE4, self._prev_pose if moved else _EYE4, moved,
-                                *self._carry_cam, n_max)
+            seeds = carry_over_prepared(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
+                                        self._carry_cam, n_max, T_world_rig, self._prev_pose)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
