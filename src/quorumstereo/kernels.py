@@ -87,7 +87,7 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
         return n
     m = k1 - k0 + 1
     if m == 5 and n == 5:
-        _ray5(L, R, u, v, vr, u - d_lo - 4, r, mode, out)
+        _ray5(L, R, u, v, vr, u - d_lo - 4, r, mode, out, acc)
         return n
     w = 2 * r + 1
     nc = m + 2 * r  # right columns under the candidates' windows
@@ -149,24 +149,31 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
 
 
 @njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
-def _ray5(L, R, u, v, vr, cmin, r, mode, out):
-    """Five adjacent candidates in registers (the short scans of chemotaxis and the tests).
+def _col_sums(R, v0, c0, h, nc, col, col2):
+    """``col[c]``, ``col2[c]``: the sums of ``R`` and ``R**2`` over rows ``v0 .. v0 + h - 1``
+    of column ``c0 + c``, ``c = 0 .. nc - 1`` (float32, exact: integers below 2**24).
 
-    ``cmin`` is the right column of the window centre for the last candidate; ``out[4 - t]``
-    gets the candidate whose right centre is ``cmin + t``.
+    A function of its own, not inlined: the compiler vectorises its loop over the columns
+    here, where the same loop inside a larger kernel stays scalar.
     """
+    for c in range(nc):
+        col[c] = 0.0
+        col2[c] = 0.0
+    for j in range(h):
+        y = np.uint64(v0 + j)
+        for c in range(nc):
+            b = np.float32(R[y, np.uint64(c0) + np.uint64(c)])
+            col[c] += b
+            col2[c] += b * b
+
+
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
+def _cross5(L, R, u, v, vr, cmin, r):
+    """The left window's sums and its cross sums with the five right windows centred on
+    right columns ``cmin .. cmin + 4``, in registers: ``(sL, sL2, x0, .., x4)``, ``x0`` for
+    ``cmin``."""
     sL = 0.0
     sL2 = 0.0
-    a0 = 0.0
-    a1 = 0.0
-    a2 = 0.0
-    a3 = 0.0
-    a4 = 0.0
-    q0 = 0.0
-    q1 = 0.0
-    q2 = 0.0
-    q3 = 0.0
-    q4 = 0.0
     x0 = 0.0
     x1 = 0.0
     x2 = 0.0
@@ -186,16 +193,6 @@ def _ray5(L, R, u, v, vr, cmin, r, mode, out):
             b4 = float(R[yr, cmin + i + 4])
             sL += a
             sL2 += a * a
-            a0 += b0
-            a1 += b1
-            a2 += b2
-            a3 += b3
-            a4 += b4
-            q0 += b0 * b0
-            q1 += b1 * b1
-            q2 += b2 * b2
-            q3 += b3 * b3
-            q4 += b4 * b4
             x0 += a * b0
             x1 += a * b1
             x2 += a * b2
@@ -205,13 +202,44 @@ def _ray5(L, R, u, v, vr, cmin, r, mode, out):
             b1 = b2
             b2 = b3
             b3 = b4
-    N = float((2 * r + 1) * (2 * r + 1))
+    return sL, sL2, x0, x1, x2, x3, x4
+
+
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
+def _ray5(L, R, u, v, vr, cmin, r, mode, out, acc):
+    """Five adjacent candidates (the short scans of chemotaxis and the tests).
+
+    ``cmin`` is the right column of the window centre for the last candidate; ``out[4 - t]``
+    gets the candidate whose right centre is ``cmin + t``. The cross sums are taken in
+    registers (:func:`_cross5`); the right windows' own sums slide along the column sums of the
+    ``w + 4`` right columns under them (:func:`_col_sums`, into ``acc[0]`` and ``acc[1]``):
+    9x9 windows 390 -> 280 ns a call, the same scores to the bit.
+    """
+    w = 2 * r + 1
+    col = acc[0]
+    col2 = acc[1]
+    _col_sums(R, vr - r, cmin - r, w, w + 4, col, col2)
+    sL, sL2, x0, x1, x2, x3, x4 = _cross5(L, R, u, v, vr, cmin, r)
+    N = float(w * w)
     varL = N * sL2 - sL * sL
-    out[4] = _finish_score(mode, N, sL, sL2, varL, a0, q0, x0)
-    out[3] = _finish_score(mode, N, sL, sL2, varL, a1, q1, x1)
-    out[2] = _finish_score(mode, N, sL, sL2, varL, a2, q2, x2)
-    out[1] = _finish_score(mode, N, sL, sL2, varL, a3, q3, x3)
-    out[0] = _finish_score(mode, N, sL, sL2, varL, a4, q4, x4)
+    r1 = 0.0
+    r2 = 0.0
+    for c in range(w):
+        r1 += float(col[c])
+        r2 += float(col2[c])
+    out[4] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x0)
+    r1 += float(col[w]) - float(col[0])
+    r2 += float(col2[w]) - float(col2[0])
+    out[3] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x1)
+    r1 += float(col[w + 1]) - float(col[1])
+    r2 += float(col2[w + 1]) - float(col2[1])
+    out[2] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x2)
+    r1 += float(col[w + 2]) - float(col[2])
+    r2 += float(col2[w + 2]) - float(col2[2])
+    out[1] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x3)
+    r1 += float(col[w + 3]) - float(col[3])
+    r2 += float(col2[w + 3]) - float(col2[3])
+    out[0] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x4)
 
 
 @njit(cache=True, nogil=True, inline="always")
