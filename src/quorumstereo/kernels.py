@@ -56,6 +56,10 @@ def _window_inside(H, W, u, v, r):
     return u - r >= 0 and u + r < W and v - r >= 0 and v + r < H
 
 
+#: Candidates from which :func:`_ray_scores` scores in a loop of its own (:func:`_finish_scores`).
+_SPLIT_FINISH = 16
+
+
 @njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
 def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     """Similarity of the left window at ``(u, v)`` with right windows along the ray.
@@ -134,18 +138,52 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     sL = float(sL)
     sL2 = float(sL2)
     varL = N * sL2 - sL * sL
-    r1 = 0.0
-    r2 = 0.0
+    if wide or m < _SPLIT_FINISH:
+        # slid in float64 and scored on the way: window sums up to w * w * 255**2, past
+        # float32's exact integers, or too few candidates to pay for a second loop
+        r1 = 0.0
+        r2 = 0.0
+        for c in range(w):
+            r1 += float(colR[c])
+            r2 += float(colR2[c])
+        for t in range(m):
+            if t > 0:  # slide the window one column right
+                r1 += float(colR[t + w - 1]) - float(colR[t - 1])
+                r2 += float(colR2[t + w - 1]) - float(colR2[t - 1])
+            lr = out[k1 - t] if wide else float(sLR[t])
+            out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, r1, r2, lr)
+        return n
+    # the right windows' sums, sliding along the column sums, in place over them (exact in
+    # float32, below 15 * 15 * 255**2); then the scores (:func:`_finish_scores`)
+    r1 = np.float32(0.0)
+    r2 = np.float32(0.0)
     for c in range(w):
-        r1 += float(colR[c])
-        r2 += float(colR2[c])
+        r1 += colR[c]
+        r2 += colR2[c]
     for t in range(m):
-        if t > 0:  # slide the window one column right
-            r1 += float(colR[t + w - 1]) - float(colR[t - 1])
-            r2 += float(colR2[t + w - 1]) - float(colR2[t - 1])
-        lr = out[k1 - t] if wide else float(sLR[t])
-        out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, r1, r2, lr)
+        c1 = colR[t]
+        c2 = colR2[t]
+        colR[t] = r1
+        colR2[t] = r2
+        if t + 1 < m:  # slide the window one column right
+            r1 += colR[t + w] - c1
+            r2 += colR2[t + w] - c2
+    _finish_scores(colR, colR2, sLR, out, m, k1, mode, N, sL, sL2, varL)
     return n
+
+
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"}, error_model="numpy")
+def _finish_scores(r1, r2, lr, out, m, k1, mode, N, sL, sL2, varL):
+    """``out[k1 - t]``: the score of candidate ``t < m`` from its right window's sums
+    ``r1[t]``, ``r2[t]`` and cross sum ``lr[t]`` (float32, exact) and the left window's.
+
+    A function of its own, not inlined, with numpy's error model (no test for a division by
+    zero, which the score's guard rules out): its loop is vectorised, where the same loop
+    inside :func:`_ray_scores` is not (a square root and a division a candidate, scalar, were
+    half of a long scan's cost).
+    """
+    for t in range(m):
+        out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, np.float64(r1[t]), np.float64(r2[t]), np.float64(lr[t]))
 
 
 @njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
