@@ -169,10 +169,12 @@ def exact_zncc(L, R, u, v, d_lo, d_hi, r):
 
 
 @pytest.mark.parametrize("r", [1, 2, 4, 7, 12])
-@pytest.mark.parametrize("d_lo, d_hi", [(0, 40), (10, 14), (20, 20)])
+@pytest.mark.parametrize("d_lo, d_hi", [(0, 40), (10, 14), (3, 12), (20, 20)])
 def test_zncc_kernel_is_exact(pair, r, d_lo, d_hi):
     """The window sums are integers, exact however the compiler fuses or orders them (the
-    kernels may use fused multiply-adds): the scores equal those of exact sums to the bit."""
+    kernels may use fused multiply-adds): the scores equal those of exact sums to the bit, on
+    each of the kernel's paths (5 candidates, fewer than 16, more; windows up to 15x15 and
+    wider)."""
     rng = np.random.default_rng(5)
     L = rng.integers(0, 256, (80, 160), dtype=np.uint8)
     R = rng.integers(0, 256, (80, 160), dtype=np.uint8)
