@@ -123,6 +123,19 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
             b = np.float32(R[yr, c0 + np.uint64(c)])
             colR[c] += b
             colR2[c] += b * b
+        if w == 5:
+            # the coarse levels' window: the row's five left pixels in registers, one pass
+            # over the candidates (the general loop's pass per pixel loads and stores every
+            # candidate's sum five times; 81 candidates: 244 -> 169 ns a window)
+            a0 = np.float32(L[yl, ul])
+            a1 = np.float32(L[yl, ul + np.uint64(1)])
+            a2 = np.float32(L[yl, ul + np.uint64(2)])
+            a3 = np.float32(L[yl, ul + np.uint64(3)])
+            a4 = np.float32(L[yl, ul + np.uint64(4)])
+            sL += a0 + a1 + a2 + a3 + a4
+            sL2 += a0 * a0 + a1 * a1 + a2 * a2 + a3 * a3 + a4 * a4
+            _cross_row5(R, yr, c0, m, a0, a1, a2, a3, a4, sLR)
+            continue
         for i in range(w):
             a = np.float32(L[yl, ul + np.uint64(i)])
             sL += a
@@ -170,6 +183,18 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
             r2 += colR2[t + w] - c2
     _finish_scores(colR, colR2, sLR, out, m, k1, mode, N, sL, sL2, varL)
     return n
+
+
+@njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
+def _cross_row5(R, yr, c0, m, a0, a1, a2, a3, a4, sLR):
+    """``sLR[t] += sum_i a_i R[yr, c0 + t + i]``, ``t < m``: one row of a 5x5 window's cross
+    sums (float32, exact: integers below 2**24). A function of its own, so that its loop over
+    the candidates is vectorised."""
+    for t in range(m):
+        c = c0 + np.uint64(t)
+        sLR[t] += (a0 * np.float32(R[yr, c]) + a1 * np.float32(R[yr, c + np.uint64(1)])
+                   + a2 * np.float32(R[yr, c + np.uint64(2)]) + a3 * np.float32(R[yr, c + np.uint64(3)])
+                   + a4 * np.float32(R[yr, c + np.uint64(4)]))
 
 
 @njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"}, error_model="numpy")
