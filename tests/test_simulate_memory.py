@@ -96,3 +96,35 @@ def test_cells_near_the_robot_are_not_forgotten_for_their_age():
     mem.add(np.array([[0.0, 1.5]]), 0.0, T_world_rig=T, view=VIEW)
     mem.add(np.zeros((0, 2)), 1.5, T_world_rig=T, view=VIEW)
     assert mem.xz.shape[0] == 0
+
+
+def test_time_out_of_view_does_not_count_towards_the_view_timeout():
+    # a cell seen at t = 0, then out of view (the robot looks the other way) for 6 s: when the
+    # robot turns back to it, the locator must get its frames to find it again before the cell
+    # is taken as gone (dev room 103 #19: a pole swept back into view was dropped in its first
+    # frame there, and later driven into)
+    dt = 1.0 / 15
+    away, facing = robot_pose_matrix(0.0, 0.0, math.pi), robot_pose_matrix(0.0, 0.0, 0.0)
+    mem = ObstacleMemory(duration_s=20.0, view_timeout_s=1.0)
+    mem.add(np.array([[0.0, 1.5]]), 0.0, T_world_rig=facing, view=VIEW)
+    for k in range(1, 91):  # 6 s looking away: out of view, kept
+        mem.add(np.zeros((0, 2)), k * dt, T_world_rig=away, view=VIEW)
+    assert mem.xz.shape[0] == 1
+    t = 90 * dt
+    for k in range(1, 15):  # back in view, not found again for 14 frames (0.93 s): still kept
+        mem.add(np.zeros((0, 2)), t + k * dt, T_world_rig=facing, view=VIEW)
+        assert mem.xz.shape[0] == 1, k
+    mem.add(np.array([[0.01, 1.51]]), t + 15 * dt, T_world_rig=facing, view=VIEW)  # found again
+    t += 15 * dt
+    for k in range(1, 16):  # 1 s in view (15 frames) not seen again: kept; the 16th drops it
+        mem.add(np.zeros((0, 2)), t + k * dt, T_world_rig=facing, view=VIEW)
+    assert mem.xz.shape[0] == 1  # kept, counted from its last sight
+    mem.add(np.zeros((0, 2)), t + 16 * dt, T_world_rig=facing, view=VIEW)
+    assert mem.xz.shape[0] == 0  # what is gone from a place in view still leaves no ghost
+    # what was in view, went out of view, and came back counts its time in view only, summed
+    mem = ObstacleMemory(duration_s=20.0, view_timeout_s=1.0)
+    mem.add(np.array([[0.0, 1.5]]), 0.0, T_world_rig=facing, view=VIEW)
+    poses = [facing] * 10 + [away] * 30 + [facing] * 4 + [away] * 30 + [facing] * 2
+    for k, T in enumerate(poses, 1):  # 0.67 s + 0.27 s + 0.13 s in view: more than 1 s at the last
+        mem.add(np.zeros((0, 2)), k * dt, T_world_rig=T, view=VIEW)
+        assert mem.xz.shape[0] == (0 if k == len(poses) else 1), k

@@ -750,8 +750,13 @@ class ObstacleMemory:
     and the range), not hidden behind a point seen now (one nearer by ``occlusion_m`` at the
     same bearing, within a degree or two), and looked at from within ``facing_deg`` of the
     direction it was seen from (a face seen from behind is not expected to be seen), that no
-    new point has come within ``confirm_m`` of (counted in whole cells along each axis) for
-    ``view_timeout_s`` is dropped (what moved away is forgotten quickly); elsewhere, a cell lives
+    new point has come within ``confirm_m`` of (counted in whole cells along each axis) while it
+    was in view for ``view_timeout_s`` (the frames it was in view since it was last seen, each
+    counting the time since the frame before) is dropped (what moved away is forgotten quickly).
+    The time out of view does not count: a cell last seen 6 s ago, out of view since, is not
+    dropped in the first frame it comes back into view, before the locator has had a frame to
+    find it again (dev room 103 #19: the robot, turning at 1.5 rad/s, swept a mapped pole 1.5 m
+    away into view; the pole was dropped at once, and driven into 7 s later). Elsewhere, a cell lives
     ``duration_s`` after it was last seen (what is beside, behind or hidden is remembered), and
     for as long as it lies within ``keep_near_m`` of the robot: the cameras cannot see what is
     beside the robot, so not seeing it again says nothing (evaluation rooms 4 and 20, followed in
@@ -779,6 +784,8 @@ class ObstacleMemory:
         self.xz = np.zeros((0, 2))
         self.t = np.zeros(0)
         self.seen_from = np.zeros((0, 2))  # unit direction (world x, z) from the robot, when last seen
+        self.viewed = np.zeros(0)  # seconds in view (see the class) since last seen
+        self._t_prev = None  # the time of the last add
         self._pend_xz = np.zeros((0, 2))
         self._pend_t = np.zeros(0)
 
@@ -807,14 +814,18 @@ class ObstacleMemory:
         xz = xz[np.all(np.isfinite(xz), axis=1)]
         if self.pending > 0:
             xz = self._confirmed(xz, t_s)
-        old_x, old_t, old_d = self.xz, self.t.copy(), self.seen_from
+        old_x, old_t, old_d, old_v = self.xz, self.t.copy(), self.seen_from, self.viewed.copy()
+        gap = 0.0 if self._t_prev is None else max(0.0, float(t_s) - self._t_prev)  # since the frame before
+        self._t_prev = float(t_s)
         new_d = np.zeros_like(xz)
         if T_world_rig is not None:
             rel = xz - np.asarray(T_world_rig, float)[[0, 2], 3]
             new_d = rel / np.maximum(np.hypot(rel[:, 0], rel[:, 1]), 1e-9)[:, None]
         if old_x.shape[0] and xz.shape[0]:
             # refresh the old cells the new points confirm: those within ``confirm_m`` (in cells)
-            old_t[self._near(self._keys(old_x), np.unique(self._keys(xz)))] = float(t_s)
+            again = self._near(self._keys(old_x), np.unique(self._keys(xz)))
+            old_t[again] = float(t_s)
+            old_v[again] = 0.0
         age = float(t_s) - old_t
         keep = age < self.duration
         if T_world_rig is not None and old_x.shape[0]:
@@ -835,14 +846,16 @@ class ObstacleMemory:
                 now = rel_old / np.maximum(dist_old, 1e-9)[:, None]
                 facing = np.sum(now * old_d, axis=1) >= math.cos(math.radians(self.facing_deg))
                 in_view &= facing | ~np.any(old_d != 0, axis=1)
-            keep &= ~(in_view & (age > self.view_timeout))
+            old_v[in_view & (age > 0)] += gap
+            keep &= ~(in_view & (old_v > self.view_timeout))
         allx = np.vstack([xz, old_x[keep]])
         allt = np.concatenate([np.full(xz.shape[0], float(t_s)), old_t[keep]])
         alld = np.vstack([new_d, old_d[keep]])
+        allv = np.concatenate([np.zeros(xz.shape[0]), old_v[keep]])
         if allx.shape[0]:
             _, first = np.unique(self._keys(allx), return_index=True)  # newest first
-            allx, allt, alld = allx[first], allt[first], alld[first]
-        self.xz, self.t, self.seen_from = allx, allt, alld
+            allx, allt, alld, allv = allx[first], allt[first], alld[first], allv[first]
+        self.xz, self.t, self.seen_from, self.viewed = allx, allt, alld, allv
 
     def _hidden(self, q: np.ndarray, rng: np.ndarray, seen: np.ndarray, step_deg: float = 1.0) -> np.ndarray:
         """Which rig-frame cells ``q`` lie behind a point ``seen`` now (nearer by ``occlusion_m``
