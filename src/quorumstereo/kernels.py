@@ -72,8 +72,11 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     once per column (``n + 2 r`` columns), and each candidate's window sums slide along them,
     so only the cross term ``sum L R`` costs a multiply per pixel and candidate. The loop over
     candidates is innermost and contiguous in the right image's row, which the compiler
-    vectorises. Every sum is an integer, exact in float32 below 2**24; the cross term of
-    windows wider than 15x15 is summed row by row in float64.
+    vectorises (a 5x5 window's row in one pass, :func:`_cross_row5`). From
+    :data:`_SPLIT_FINISH` candidates on, the scores are taken in a vectorised loop of their own
+    (:func:`_finish_scores`). Every sum is an integer, exact in float32 below 2**24; the cross
+    term of windows wider than 15x15 is summed row by row in float64, and their window sums
+    slide in float64.
     """
     H, W = L.shape
     n = d_hi - d_lo + 1
