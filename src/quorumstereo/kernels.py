@@ -157,17 +157,7 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
     if wide or m < _SPLIT_FINISH:
         # slid in float64 and scored on the way: window sums up to w * w * 255**2, past
         # float32's exact integers, or too few candidates to pay for a second loop
-        r1 = 0.0
-        r2 = 0.0
-        for c in range(w):
-            r1 += float(colR[c])
-            r2 += float(colR2[c])
-        for t in range(m):
-            if t > 0:  # slide the window one column right
-                r1 += float(colR[t + w - 1]) - float(colR[t - 1])
-                r2 += float(colR2[t + w - 1]) - float(colR2[t - 1])
-            lr = out[k1 - t] if wide else float(sLR[t])
-            out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, r1, r2, lr)
+        _slide_and_score(colR, colR2, sLR, wide, w, m, k1, mode, N, sL, sL2, varL, out)
         return n
     # the right windows' sums, sliding along the column sums, in place over them (exact in
     # float32, below 15 * 15 * 255**2); then the scores (:func:`_finish_scores`)
@@ -186,6 +176,24 @@ def _ray_scores(L, R, u, v, dv, d_lo, d_hi, r, mode, out, acc):
             r2 += colR2[t + w] - c2
     _finish_scores(colR, colR2, sLR, out, m, k1, mode, N, sL, sL2, varL)
     return n
+
+
+@njit(cache=True, nogil=True, inline="always")
+def _slide_and_score(colR, colR2, sLR, lr_in_out, w, m, k1, mode, N, sL, sL2, varL, out):
+    """``out[k1 - t]``, ``t < m``: the scores, the right windows' sums sliding in float64 along
+    the column sums ``colR``, ``colR2``; the cross sum of candidate ``t`` is ``out[k1 - t]``
+    when ``lr_in_out``, else ``sLR[t]``."""
+    r1 = 0.0
+    r2 = 0.0
+    for c in range(w):
+        r1 += float(colR[c])
+        r2 += float(colR2[c])
+    for t in range(m):
+        if t > 0:  # slide the window one column right
+            r1 += float(colR[t + w - 1]) - float(colR[t - 1])
+            r2 += float(colR2[t + w - 1]) - float(colR2[t - 1])
+        lr = out[k1 - t] if lr_in_out else float(sLR[t])
+        out[k1 - t] = _finish_score(mode, N, sL, sL2, varL, r1, r2, lr)
 
 
 @njit(cache=True, nogil=True, _nrt=False, fastmath={"contract"})
@@ -278,34 +286,19 @@ def _ray5(L, R, u, v, vr, cmin, r, mode, out, acc):
     ``cmin`` is the right column of the window centre for the last candidate; ``out[4 - t]``
     gets the candidate whose right centre is ``cmin + t``. The cross sums are taken in
     registers (:func:`_cross5`); the right windows' own sums slide along the column sums of the
-    ``w + 4`` right columns under them (:func:`_col_sums`, into ``acc[0]`` and ``acc[1]``):
-    9x9 windows 390 -> 280 ns a call, the same scores to the bit.
+    ``w + 4`` right columns under them (:func:`_col_sums`, into ``acc[0]`` and ``acc[1]``) as a
+    longer scan's do (:func:`_slide_and_score`): 9x9 windows 390 -> 280 ns a call, the same
+    scores to the bit.
     """
     w = 2 * r + 1
     col = acc[0]
     col2 = acc[1]
     _col_sums(R, vr - r, cmin - r, w, w + 4, col, col2)
-    sL, sL2, x0, x1, x2, x3, x4 = _cross5(L, R, u, v, vr, cmin, r)
+    sL, sL2, out[4], out[3], out[2], out[1], out[0] = _cross5(L, R, u, v, vr, cmin, r)
     N = float(w * w)
     varL = N * sL2 - sL * sL
-    r1 = 0.0
-    r2 = 0.0
-    for c in range(w):
-        r1 += float(col[c])
-        r2 += float(col2[c])
-    out[4] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x0)
-    r1 += float(col[w]) - float(col[0])
-    r2 += float(col2[w]) - float(col2[0])
-    out[3] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x1)
-    r1 += float(col[w + 1]) - float(col[1])
-    r2 += float(col2[w + 1]) - float(col2[1])
-    out[2] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x2)
-    r1 += float(col[w + 2]) - float(col[2])
-    r2 += float(col2[w + 2]) - float(col2[2])
-    out[1] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x3)
-    r1 += float(col[w + 3]) - float(col[3])
-    r2 += float(col2[w + 3]) - float(col2[3])
-    out[0] = _finish_score(mode, N, sL, sL2, varL, r1, r2, x4)
+    # the cross sums wait in ``out`` (float64: exact for every window size), as a wide scan's do
+    _slide_and_score(col, col2, acc[2], True, w, 5, 4, mode, N, sL, sL2, varL, out)
 
 
 @njit(cache=True, nogil=True, inline="always")
