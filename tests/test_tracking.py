@@ -440,21 +440,50 @@ def kernel_cases(rng):
         yield np.column_stack([organ, np.roll(s, n // 3), -organ])
 
 
+def _one_group_stats(p, uv, disp):
+    from quorumstereo.tracking import _measure_groups
+    n = p.shape[0]
+    return _measure_groups(np.zeros(n, np.int64), p, uv, disp, np.zeros(1, np.int64), np.eye(4), False)[6][0]
+
+
 def test_stats_kernel_matches_numpy_exactly():
-    from quorumstereo.tracking import _N_STATS, _point_stats
+    from quorumstereo.tracking import _N_STATS, _measure
     rng = np.random.default_rng(3)
     for p in kernel_cases(rng):
         n = p.shape[0]
         uv = rng.uniform(0, 320, (n, 2))
         disp = rng.uniform(1, 40, n)
         want = slow_stats(p, uv, disp)
-        got = _point_stats(p, uv, disp)
+        got = _one_group_stats(p, uv, disp)
         assert got.shape == (_N_STATS,)
         np.testing.assert_array_equal(got, want)  # bit-identical, not close
-        np.testing.assert_array_equal(_point_stats(p, None, None)[:14], want[:14])
-        assert np.isnan(_point_stats(p, None, None)[14:]).all()
+        m = _measure(p, None, [0])  # without pixels: no border cuts it
+        np.testing.assert_array_equal(np.concatenate([m.front_rig, m.centroid_rig, m.bbox_min, m.bbox_max, m.x_q]),
+                                      want[:14])
+        assert m.cut == 0 and m.uv is None and m.points_f is p
     uv[3, 0] = np.nan  # a NaN pixel makes the pixel bounds NaN, as np.min and np.max do
-    assert np.isnan(_point_stats(p, uv, disp)[14:]).all()
+    assert np.isnan(_one_group_stats(p, uv, disp)[14:]).all()
+
+
+def test_measurement_in_the_world_matches_numpy():
+    from quorumstereo.tracking import _measure
+    rng = np.random.default_rng(6)
+    for n in (1, 2, 5, 40, 300):
+        p = rng.normal(size=(n, 3)) + [0.0, 0.0, 2.0]
+        yaw = rng.uniform(-np.pi, np.pi)
+        T = np.eye(4)
+        T[:3, :3] = [[np.cos(yaw), 0.0, np.sin(yaw)], [0.0, 1.0, 0.0], [-np.sin(yaw), 0.0, np.cos(yaw)]]
+        T[:3, 3] = rng.normal(size=3) * 3.0
+        R, r = T[:3, :3], T[:3, 3]
+        m = _measure(p, T, [7])
+        np.testing.assert_allclose(m.points_f, p @ R.T + r, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m.front_f, R @ m.front_rig + r, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m.centroid_f, R @ p.mean(axis=0) + r, rtol=0, atol=1e-12)
+        lo, hi = p.min(axis=0), p.max(axis=0)
+        corners = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[2], hi[2])]) @ R.T + r
+        np.testing.assert_allclose(m.foot_lo, corners[:, [0, 2]].min(axis=0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m.foot_hi, corners[:, [0, 2]].max(axis=0), rtol=0, atol=1e-12)
+        assert m.source_ids == [7] and m.nearest == float(m.front_rig[2])
 
 
 def test_selection_kernel_places_the_order_statistic():

@@ -507,36 +507,90 @@ def _group_stats(ids, points, uv, disp, group_ids, which, points_out, uv_out, di
             _stats_into(points_out[a:b], uv_out[a:b], disp_out[a:b], buf, stats[g])
 
 
-def _point_stats(points: np.ndarray, uv: np.ndarray | None, disp: np.ndarray | None) -> np.ndarray:
-    """:func:`_stats_into` of ``points`` (n >= 1, finite) and their pixels (optional)."""
-    points = np.ascontiguousarray(points, dtype=np.float64)
-    if uv is None or disp is None:
-        uv, disp = np.zeros((0, 2)), np.zeros(0)
-    out = np.empty(_N_STATS)
-    _stats_into(points, np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(disp, dtype=np.float64),
-                np.empty(points.shape[0]), out)
-    return out
+@njit(cache=True, nogil=True)
+def _to_frame(T, x, y, z, out):
+    """``out`` (3,) = ``R p + r``: the point ``p = (x, y, z)`` moved by the rigid ``(4, 4)`` ``T``
+    (``R = T[:3, :3]``, ``r = T[:3, 3]``)."""
+    for i in range(3):
+        out[i] = (T[i, 0] * x + T[i, 1] * y + T[i, 2] * z) + T[i, 3]
+
+
+@njit(cache=True, nogil=True)
+def _measure_groups(ids, points, uv, disp, group_ids, T, has_T):
+    """Each group's points (:func:`_group_stats`) and, with a pose (``has_T``), where they are in
+    the filter's frame: ``(points, uv, disp, points_f, start, count, stats, geo)``, allocated
+    here. ``points_f`` rows follow ``points``; ``geo[g]``: the front point and the centroid in
+    the filter's frame (3 each) and the footprint's least and largest ``(x, z)`` (2 each).
+    Without a pose ``points_f`` and ``geo`` are left empty."""
+    n = ids.shape[0]
+    k = group_ids.shape[0]
+    p_g = np.empty((n, 3))
+    uv_g = np.empty((n, 2))
+    d_g = np.empty(n)
+    start = np.empty(k, np.int64)
+    count = np.empty(k, np.int64)
+    stats = np.empty((k, _N_STATS))
+    _group_stats(ids, points, uv, disp, group_ids, np.empty(n, np.int64), p_g, uv_g, d_g, start, count, np.empty(n),
+                 stats)
+    pf = np.empty((n if has_T else 0, 3))
+    geo = np.empty((k if has_T else 0, 10))
+    if has_T:
+        c = np.empty(3)
+        for g in range(k):
+            if count[g] == 0:
+                continue
+            st = stats[g]
+            _to_frame(T, st[0], st[1], st[2], geo[g, 0:3])
+            _to_frame(T, st[3], st[4], st[5], geo[g, 3:6])
+            lo0, lo2, hi0, hi2 = st[6], st[8], st[9], st[11]
+            for q in range(4):  # the footprint's corners
+                _to_frame(T, lo0 if q < 2 else hi0, 0.0, lo2 if q % 2 == 0 else hi2, c)
+                if q == 0:
+                    geo[g, 6], geo[g, 7], geo[g, 8], geo[g, 9] = c[0], c[2], c[0], c[2]
+                else:
+                    geo[g, 6] = min(geo[g, 6], c[0])
+                    geo[g, 7] = min(geo[g, 7], c[2])
+                    geo[g, 8] = max(geo[g, 8], c[0])
+                    geo[g, 9] = max(geo[g, 9], c[2])
+            for j in range(start[g], start[g] + count[g]):
+                _to_frame(T, p_g[j, 0], p_g[j, 1], p_g[j, 2], pf[j])
+    return p_g, uv_g, d_g, pf, start, count, stats, geo
+
+
+_EYE4 = np.eye(4)
 
 
 def _measure(points: np.ndarray, T: np.ndarray | None, ids: list, uv=None, disp=None, width=None,
-             z_far=None, margin_px: float = 0.0, margin_m: float = 0.0, stats=None) -> _Measurement:
-    """The measurement of an obstacle's finite points (n >= 1, 3), rig frame; ``stats`` are their
-    statistics when already taken (:func:`_point_stats`)."""
-    if stats is None:
-        stats = _point_stats(points, uv, disp)
+             z_far=None, margin_px: float = 0.0, margin_m: float = 0.0) -> _Measurement:
+    """The measurement of an obstacle's finite points (n >= 1, 3), rig frame, seen from pose
+    ``T`` (the filter's frame; ``None``: the rig's)."""
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    with_px = uv is not None and disp is not None
+    if with_px:
+        uv_a, d_a = np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(disp, dtype=np.float64)
+    else:  # the statistics take the pixels row by row with the points
+        uv_a, d_a = np.zeros((points.shape[0], 2)), np.zeros(points.shape[0])
+    _, _, _, pf, _, _, stats, geo = _measure_groups(
+        np.zeros(points.shape[0], np.int64), points, uv_a, d_a, np.zeros(1, np.int64),
+        _EYE4 if T is None else T, T is not None)
+    if not with_px:
+        stats[0, _S_U_RIGHT_MIN] = stats[0, _S_U_MAX] = np.nan  # as without pixels
+    return _measurement(points, uv if with_px else None, disp if with_px else None, pf if T is not None else None,
+                        stats[0], geo[0] if T is not None else None, ids, width, z_far, margin_px, margin_m)
+
+
+def _measurement(points, uv, disp, points_f, stats, geo, ids: list, width, z_far, margin_px: float,
+                 margin_m: float) -> _Measurement:
+    """A :class:`_Measurement` from an obstacle's points (and pixels), their statistics (a row
+    of :func:`_measure_groups`) and, with a pose, their ``points_f`` and ``geo`` row (``None``:
+    the filter runs in the rig frame)."""
     front, cen, lo, hi = stats[_S_FRONT], stats[_S_CENTROID], stats[_S_LO], stats[_S_HI]
-    lo0, lo2, hi0, hi2 = float(lo[0]), float(lo[2]), float(hi[0]), float(hi[2])
-    if T is None:
+    if geo is None:
         front_f, cen_f = front, cen
-        foot_lo, foot_hi = np.array([lo0, lo2]), np.array([hi0, hi2])
+        foot_lo, foot_hi = np.array([lo[0], lo[2]]), np.array([hi[0], hi[2]])
         points_f = points
     else:
-        R, r = T[:3, :3], T[:3, 3]
-        front_f, cen_f = R @ front + r, R @ cen + r
-        c = (np.array([[lo0, 0.0, lo2], [lo0, 0.0, hi2], [hi0, 0.0, lo2], [hi0, 0.0, hi2]]) @ R.T + r).tolist()
-        foot_lo = np.array([min(c[0][0], c[1][0], c[2][0], c[3][0]), min(c[0][2], c[1][2], c[2][2], c[3][2])])
-        foot_hi = np.array([max(c[0][0], c[1][0], c[2][0], c[3][0]), max(c[0][2], c[1][2], c[2][2], c[3][2])])
-        points_f = points @ R.T + r
+        front_f, cen_f, foot_lo, foot_hi = geo[0:3], geo[3:6], geo[6:8], geo[8:10]
     # cut by a side border of the stereo view: -1 the right image's left edge (the left of the
     # view), +1 the left image's right edge, 2 both, 0 neither
     cut = 0
@@ -545,7 +599,7 @@ def _measure(points: np.ndarray, T: np.ndarray | None, ids: list, uv=None, disp=
         right = float(stats[_S_U_MAX]) > width - 1 - margin_px
         cut = 2 if (left and right) else (-1 if left else (1 if right else 0))
     # truncated: cut by a side border, or reaching the far end of the search
-    truncated = bool(cut) or (z_far is not None and hi2 > z_far - margin_m)
+    truncated = bool(cut) or (z_far is not None and float(hi[2]) > z_far - margin_m)
     return _Measurement(points=points, front_rig=front, centroid_rig=cen, bbox_min=lo, bbox_max=hi,
                         nearest=float(front[2]), front_f=front_f, centroid_f=cen_f,
                         foot_lo=foot_lo, foot_hi=foot_hi, source_ids=list(ids),
@@ -857,23 +911,22 @@ class ObstacleTracker:
         z_far = float(result.volume.z_m[1])
         edge = dict(width=width, z_far=z_far, margin_px=cfg.border_margin_px, margin_m=cfg.far_margin_m)
         if result.obstacles:
-            # the finite points of each obstacle (in their order) and their statistics, at once
+            # the finite points of each obstacle (in their order), their statistics and their
+            # place in the filter's frame, at once
             group_of: dict = {}
             for ob in result.obstacles:
                 group_of.setdefault(ob.id, len(group_of))
-            n_all, k = pts_all.shape[0], len(group_of)
-            p_g, uv_g, d_g = np.empty((n_all, 3)), np.empty((n_all, 2)), np.empty(n_all)
-            start, count = np.empty(k, dtype=np.int64), np.empty(k, dtype=np.int64)
-            stats = np.empty((k, _N_STATS))
-            _group_stats(ids, pts_all, uv_all, d_all, np.array(list(group_of), dtype=np.int64),
-                         np.empty(n_all, dtype=np.int64), p_g, uv_g, d_g, start, count, np.empty(n_all), stats)
+            p_g, uv_g, d_g, pf_g, start, count, stats, geo = _measure_groups(
+                ids, pts_all, uv_all, d_all, np.array(list(group_of), dtype=np.int64),
+                _EYE4 if T_f is None else T_f, T_f is not None)
             start_l, count_l = start.tolist(), count.tolist()
             for ob in result.obstacles:
                 g = group_of[ob.id]
                 if count_l[g] < cfg.min_points:
                     continue
                 a, b = start_l[g], start_l[g] + count_l[g]
-                meas.append(_measure(p_g[a:b], T_f, [ob.id], uv_g[a:b], d_g[a:b], stats=stats[g], **edge))
+                meas.append(_measurement(p_g[a:b], uv_g[a:b], d_g[a:b], None if T_f is None else pf_g[a:b], stats[g],
+                                         None if T_f is None else geo[g], [ob.id], **edge))
         self._edge = edge
 
         # predict
