@@ -285,6 +285,9 @@ def test_bench_stream_reports_medians():
     assert r["samples"] == 6 and r["frames"] == 4 and r["size"] == "160x120"
     assert r["stereo_bm"] == {"num_disparities": 256, "block_size": 15}
     assert r["bm_over_stream"] == pytest.approx(r["stereo_bm_ms"] / r["stream_ms"])
+    al = r["alone"]  # each method by itself, frame after frame
+    assert al["stream_ms"] >= al["locate_ms"] > 0 and al["stereo_bm_ms"] > 0
+    assert al["bm_over_locate"] == pytest.approx(al["stereo_bm_ms"] / al["locate_ms"])
     json.dumps(r, allow_nan=False)
     with pytest.raises(ValueError, match="no steady-state frames"):
         bench_stream(frames, spec.rig, warmup=10)

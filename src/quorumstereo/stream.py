@@ -511,7 +511,11 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     dict
         Medians (ms) of ``locate``, ``track_and_map``, ``stream`` (their sum, frame by frame) and
         ``stereo_bm``, the ratio ``bm_over_stream`` and the sample counts; with ``truths``,
-        ``tracking`` (:meth:`TrackingScore.to_dict`).
+        ``tracking`` (:meth:`TrackingScore.to_dict`). ``alone``: the same medians from one more
+        pass of each method by itself, frame after frame (the stream with nothing between its
+        frames, StereoBM likewise): each method's own steady state, where the interleaved
+        figures give the stream's frames the cold caches StereoBM leaves (the target is judged
+        on those).
     """
     import cv2
 
@@ -575,6 +579,28 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
                 progress(rep, k)
     if not t_all:
         raise ValueError(f"no steady-state frames: {len(frames)} frames and warmup {warmup}")
+    # each method alone, frame after frame: the stream, then StereoBM
+    loc.reset()
+    trk, omap = ObstacleTracker(), None
+    a_loc, a_all, a_bm = [], [], []
+    for k, (left, right, t_ns, T) in enumerate(frames):
+        a = time.perf_counter()
+        res = loc.update(left, right, t_ns, T_world_rig=T)
+        b = time.perf_counter()
+        if track:
+            trk.update(res, t_ns, T_world_rig=T)
+            if T is not None and rig.mount_height_m is not None:
+                omap = omap or LocalObstacleMap()
+                omap.update(res, T, t_ns)
+        c = time.perf_counter()
+        if k >= warmup:
+            a_loc.append(b - a)
+            a_all.append(c - a)
+    for k, (left, right, _, _) in enumerate(frames):
+        a = time.perf_counter()
+        run_bm(left, right)
+        if k >= warmup:
+            a_bm.append(time.perf_counter() - a)
     med = lambda a: float(np.median(a)) * 1e3  # noqa: E731
     out = {"frames": len(frames), "warmup": int(warmup), "repeats": int(repeats), "samples": len(t_all),
            "size": f"{rig.width}x{rig.height}", "locate_ms": med(t_loc), "track_and_map_ms": med(t_trk),
@@ -583,6 +609,10 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
            "locate_p90_ms": float(np.percentile(t_loc, 90)) * 1e3, "stream_p90_ms": float(np.percentile(t_all, 90)) * 1e3}
     out["bm_over_stream"] = out["stereo_bm_ms"] / out["stream_ms"] if out["stream_ms"] > 0 else None
     out["bm_over_locate"] = out["stereo_bm_ms"] / out["locate_ms"] if out["locate_ms"] > 0 else None
+    alone = {"locate_ms": med(a_loc), "stream_ms": med(a_all), "stereo_bm_ms": med(a_bm)}
+    alone["bm_over_locate"] = alone["stereo_bm_ms"] / alone["locate_ms"] if alone["locate_ms"] > 0 else None
+    alone["bm_over_stream"] = alone["stereo_bm_ms"] / alone["stream_ms"] if alone["stream_ms"] > 0 else None
+    out["alone"] = alone
     out["target_ratio"] = 30.0
     out["meets_target"] = bool(out["bm_over_stream"] is not None and out["bm_over_stream"] >= 30.0)
     if truths is not None:
@@ -693,8 +723,14 @@ def _bench_one_sequence(sequence: str, *, frames, size, warmup, repeats, config,
     print(f"| stream: update + tracker + map | {r['stream_ms']:.2f} | {r['stream_p90_ms']:.2f} | "
           f"{r['bm_over_stream']:.1f} |", file=out_fh)
     print(f"| StereoBM (256 disparities, 15x15) | {r['stereo_bm_ms']:.2f} | | 1.0 |", file=out_fh)
+    al = r["alone"]
+    print(f"| each alone, frame after frame: Locator.update | {al['locate_ms']:.2f} | | "
+          f"{al['bm_over_locate']:.1f} |", file=out_fh)
+    print(f"| each alone: update + tracker + map | {al['stream_ms']:.2f} | | {al['bm_over_stream']:.1f} |",
+          file=out_fh)
+    print(f"| each alone: StereoBM | {al['stereo_bm_ms']:.2f} | | 1.0 |", file=out_fh)
     print("", file=out_fh)
-    print(f"target: StereoBM / stream >= 30: {'met' if r['meets_target'] else 'not met'} "
+    print(f"target: StereoBM / stream >= 30, interleaved: {'met' if r['meets_target'] else 'not met'} "
           f"({r['bm_over_stream']:.1f}); median {r['median_points']:.0f} points per frame", file=out_fh)
     print("", file=out_fh)
     print(f"tracking, {sequence} (seed {seed}, every frame of the first pass, "
