@@ -210,7 +210,7 @@ def slow_carry_over(pts, fit_all, group_all, climb, rig, n_max):
         rank[a] = count.get(group[i], 0)
         count[group[i]] = rank[a] + 1
     sel = by_fit[np.argsort(rank, kind="stable")][:n_max]
-    return np.column_stack([uv[keep][sel], d[keep][sel]])
+    return np.column_stack([uv[keep][sel], d[keep][sel], climb[ahead][keep][sel]])
 
 
 def test_carry_over_matches_the_obvious_version():

@@ -1222,7 +1222,7 @@ def _near_tracked(bu, bv, bd, bstate, n, u, v, d, px):
 
 
 @njit(cache=True, nogil=True, _nrt=False)
-def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
+def _seeded(Lp, Rp, i, u, v, d, applied, margin, margin_u, p, bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
     """Place bacterium ``i`` where the last frame left it and climb its ray from there
     (``margin_u``: its least distance from a side border, ``margin`` from the top and bottom).
 
@@ -1246,6 +1246,9 @@ def _seeded(Lp, Rp, i, u, v, d, margin, margin_u, p, bu, bv, bd, bsim, bfit, wor
         conv = conv and c
     fit = max(s1, 0.0) * _weight(g, p.texture_scale)
     work[i, 8] = d - d_pred
+    # its disparity's change since the last frame: the climb, and the change the prediction
+    # already held (the next frame's prediction moves it on as much again)
+    work[i, 11] = work[i, 8] + applied
     if not conv or fit < p.settle or not (dlo - 0.5 <= d <= dhi + 0.5):
         return False
     bu[i] = u
@@ -1564,12 +1567,13 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             small, cover):
     """The colony, in place on preallocated arrays of length ``p.agents``.
 
-    ``work`` is an ``(agents, 11)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
+    ``work`` is an ``(agents, 12)`` float64 scratch: columns 0-2 position (m), 3 settled flag,
     4 neighbour count, 5 near-quorum flag (from the final tests on, the base level), 6-7 the
     ray's disparity range in the volume, 8 how far (px, signed) a carried-over bacterium climbed
     from its predicted disparity (0 for others), 9 the pyramid level of its last whole-ray
     sensing (or of its repeat's resolution), 10 whether its peak was chosen among a repeated
-    texture's (:func:`_resolve_repeat`).
+    texture's (:func:`_resolve_repeat`), 11 how far (px, signed) a carried-over bacterium's
+    disparity moved since the last frame (0 for others).
     ``barren`` is a ``(GY, GX)`` grid over the left image counting the bacteria that sensed a
     surface beyond the volume in each cell (reset here); immigrants avoid those cells.
     ``periodic``, a grid like it, marks the cells where a repeated texture's resolution walked
@@ -1599,9 +1603,11 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
     for i in range(m):
         bstate[i] = STATE_UNSETTLED
         work[i, 8] = 0.0
+        work[i, 11] = 0.0
         work[i, 9] = top
         work[i, 10] = 0.0
-        if i < n_seeds and _seeded(Lp, Rp, i, seeds[i, 0], seeds[i, 1], seeds[i, 2], margin, seed_margin, p,
+        if i < n_seeds and _seeded(Lp, Rp, i, seeds[i, 0], seeds[i, 1], seeds[i, 2],
+                                   seeds[i, 3] if seeds.shape[1] > 3 else 0.0, margin, seed_margin, p,
                                    bu, bv, bd, bsim, bfit, work, scratch, acc, stats):
             bstate[i] = STATE_SEEDED
             stats[ST_SEEDED] += 1
@@ -1712,6 +1718,7 @@ def _colony(Lp, Rp, p, seeds, bu, bv, bd, bsim, bfit, bstate, stats, scratch, ac
             # a slow bacterium (or one resting on the floor, which is no obstacle)
             n_slow += 1
             bstate[i] = STATE_UNSETTLED
+            work[i, 11] = 0.0  # no longer the point the last frame left: no known motion
             moved = False
             x = np.random.random()
             kk = -1
@@ -2009,8 +2016,8 @@ def _reported(bu, bv, bfit, bstate, width, out):
 def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, idx, uv, disp, fit, pts, climb):
     """The reported bacteria (one per pixel) as arrays: pixel, disparity, confidence in [0, 1],
     rig-frame point (:func:`_xyz_cam`, from the camera's ``fxb`` to ``cy0``: unboxing the whole
-    EngineParams costs a call several microseconds) and the signed climb of a carried-over
-    bacterium; returns their number."""
+    EngineParams costs a call several microseconds) and how far a carried-over bacterium's
+    disparity moved since the last frame (0 for others); returns their number."""
     n = _reported(bu, bv, bfit, bstate, width, idx)
     for k in range(n):
         i = idx[k]
@@ -2020,7 +2027,7 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0,
         disp[k] = d
         fit[k] = min(max(bfit[i], 0.0), 1.0)
         pts[k, 0], pts[k, 1], pts[k, 2] = _xyz_cam(u, v, d, fxb, doffs, fx, fy, cx0, cy0)
-        climb[k] = work[i, 8]
+        climb[k] = work[i, 11]
     return n
 
 
@@ -2078,7 +2085,7 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
     # round robin: every obstacle's fittest, then every obstacle's second, ... (stable: a
     # counting sort by rank, in order of fitness within a rank)
     m = min(n_max, nk)
-    out = np.empty((m, 3))
+    out = np.empty((m, 4))
     first = np.zeros(r_max + 2, np.int64)
     for a in range(nk):
         first[rank[a] + 1] += 1
@@ -2092,6 +2099,7 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
             out[k, 0] = u[j]
             out[k, 1] = v[j]
             out[k, 2] = d[j]
+            out[k, 3] = climb[kept[j]]
     return out
 
 
@@ -2100,15 +2108,16 @@ _EYE4 = np.eye(4)
 
 def carry_over_seeds(points_in_rig, fitness, obstacle, climb_px, rig, n_max: int, *,
                      T_world_rig=None, T_world_rig_prev=None) -> np.ndarray:
-    """Where the bacteria of the last frame start the next one: ``(K, 3)`` ``(u, v, d)``.
+    """Where the bacteria of the last frame start the next one: ``(K, 4)`` ``(u, v, d, step)``.
 
     The last frame's reported points (``(N, 3)`` in the rig frame of the new frame, or of the
     last frame when both poses are given: they are then moved by the rig's motion, the
     ``(4, 4)`` rigid poses ``T_world_rig_prev`` of the last frame and ``T_world_rig`` of the
     new one), projected into the left image, their disparity moved on by the last frame's
-    climb ``climb_px`` (constant velocity along the ray); those in view are shared out among
-    the obstacles (``obstacle`` ids, ``-1`` none), fittest first within each, round robin, so
-    a large obstacle cannot crowd out the few points just found on a new one; at most ``n_max``.
+    change ``climb_px`` (constant velocity along the ray: ``step``, the change each carries);
+    those in view are shared out among the obstacles (``obstacle`` ids, ``-1`` none), fittest
+    first within each, round robin, so a large obstacle cannot crowd out the few points just
+    found on a new one; at most ``n_max``.
     """
     pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
     moved = T_world_rig is not None and T_world_rig_prev is not None
@@ -2177,7 +2186,7 @@ class EngineBuffers:
         n = max(int(max_disp_span) + 8, 64) + 4 * REPEAT_CANDIDATES  # the end: a repeat's peaks
         self.scratch = np.zeros(n)
         self.acc = np.zeros((3, n + 32), np.float32)  # room for the column sums of windows up to 31 px
-        self.work = np.zeros((agents, 11))
+        self.work = np.zeros((agents, 12))
         self.barren = np.zeros(BARREN_GRID)
         self.periodic = np.zeros(BARREN_GRID)  # cells of a repeated texture nothing resolves
         # the colony's own scratch: depth order, sweep and quorum indices; recruitment weights
@@ -2221,9 +2230,14 @@ def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers
     ``pyr_left[0]`` is the ``(H, W)`` uint8 grey image, ``pyr_left[1:]`` its coarser levels
     (see :func:`quorumstereo.preprocess.build_pyramid`); likewise on the right. ``seeds`` is
     an optional ``(K, 3)`` float64 array of ``(u, v, d)`` where bacteria carried over from the
-    last frame start.
+    last frame start, or ``(K, 4)`` with the change of disparity ``d`` holds since the last
+    frame (:func:`carry_over_seeds`).
     """
-    seeds = _NO_SEEDS if seeds is None else np.ascontiguousarray(seeds, dtype=np.float64).reshape(-1, 3)
+    if seeds is None:
+        seeds = _NO_SEEDS
+    else:
+        seeds = np.ascontiguousarray(seeds, dtype=np.float64)
+        seeds = seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
     _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
             buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
