@@ -1246,11 +1246,11 @@ def _seeded(Lp, Rp, i, u, v, d, applied, margin, margin_u, p, bu, bv, bd, bsim, 
         conv = conv and c
     fit = max(s1, 0.0) * _weight(g, p.texture_scale)
     work[i, 8] = d - d_pred
+    if not conv or fit < p.settle or not (dlo - 0.5 <= d <= dhi + 0.5):
+        return False  # it immigrates instead: no known motion (column 11 stays 0)
     # its disparity's change since the last frame: the climb, and the change the prediction
     # already held (the next frame's prediction moves it on as much again)
     work[i, 11] = work[i, 8] + applied
-    if not conv or fit < p.settle or not (dlo - 0.5 <= d <= dhi + 0.5):
-        return False
     bu[i] = u
     bv[i] = v
     bd[i] = d
