@@ -187,6 +187,43 @@ def test_bad_input():
         trk.update(empty, 1.5)
     with pytest.raises(ValueError, match=r"T_world_rig must be a finite \(4, 4\)"):
         trk.update(empty, 20, T_world_rig=np.eye(3))
+    # a pose that is not finite: refused before anything changes
+    rng = np.random.default_rng(2)
+    trk = ObstacleTracker()
+    trk.update(fake_result(box_points(rng, (0.0, 1.5))), 0, T_world_rig=np.eye(4))
+    before = [t.to_dict() for t in trk.all_tracks()]
+    bad = np.eye(4)
+    bad[0, 3] = np.nan
+    with pytest.raises(ValueError, match=r"T_world_rig must be a finite \(4, 4\) matrix, got non-finite"):
+        trk.update(fake_result(box_points(rng, (0.0, 1.4))), DT_NS, T_world_rig=bad)
+    assert [t.to_dict() for t in trk.all_tracks()] == before and trk.frames == 1
+    tracks = trk.update(fake_result(box_points(rng, (0.0, 1.5))), DT_NS, T_world_rig=np.eye(4))
+    assert [(t.id, t.hits) for t in tracks] == [(0, 2)]
+
+
+def test_many_obstacles_grow_the_tracker_and_keep_their_ids():
+    """More obstacles than the tracker first makes room for (8 tracks, 4 obstacles a frame,
+    256 points): the arrays grow, every track keeps its id and place, and those missed for a
+    while come back under their ids."""
+    rng = np.random.default_rng(21)
+    rig = qs.StereoRig.seed()
+    centres = [(x, z) for z, xs in ((1.6, (-0.6, 0.0, 0.6)), (2.3, (-1.0, -0.3, 0.4, 1.1)),
+                                    (3.0, (-1.2, -0.4, 0.4, 1.2))) for x in xs]
+    trk = ObstacleTracker()
+    first = {}
+    for k in range(6):
+        boxes = centres if k < 3 or k == 5 else centres[:2]
+        res = fake_result(np.vstack([box_points(rng, c, size=(0.2, 0.5, 0.2), n=30) for c in boxes]), rig=rig)
+        tracks = trk.update(res, k * DT_NS)
+        if k in (1, 2, 5):
+            assert len(tracks) == len(res.obstacles) == len(centres) > 8
+            assert all(t.state == "confirmed" for t in tracks)
+            for t in tracks:
+                x, z = first.setdefault(t.id, (t.front_rig[0], t.nearest_distance))
+                assert abs(t.front_rig[0] - x) < 0.05 and abs(t.nearest_distance - z) < 0.02
+        if k in (3, 4):
+            assert sum(t.state == "confirmed" for t in tracks) == 2 and len(tracks) == len(centres)
+    assert trk.ids_issued == len(centres)
 
 
 # ---------------------------------------------------------------------- scoring
@@ -457,10 +494,13 @@ def test_stats_kernel_matches_numpy_exactly():
         got = _one_group_stats(p, uv, disp)
         assert got.shape == (_N_STATS,)
         np.testing.assert_array_equal(got, want)  # bit-identical, not close
-        m = _measure(p, None, [0])  # without pixels: no border cuts it
-        np.testing.assert_array_equal(np.concatenate([m.front_rig, m.centroid_rig, m.bbox_min, m.bbox_max, m.x_q]),
-                                      want[:14])
-        assert m.cut == 0 and m.uv is None and m.points_f is p
+        m = _measure(p)  # without pixels: no border cuts it
+        np.testing.assert_array_equal(np.concatenate([m["front_rig"], m["centroid_rig"], m["bbox_min"],
+                                                      m["bbox_max"], m["x_q"]]), want[:14])
+        assert m["cut"] == 0 and m["points_f"] is p and not m["truncated"]
+        np.testing.assert_array_equal(m["front_f"], m["front_rig"])  # the rig frame is the filter's
+        np.testing.assert_array_equal(m["foot_lo"], want[[6, 8]])
+        np.testing.assert_array_equal(m["foot_hi"], want[[9, 11]])
     uv[3, 0] = np.nan  # a NaN pixel makes the pixel bounds NaN, as np.min and np.max do
     assert np.isnan(_one_group_stats(p, uv, disp)[14:]).all()
 
@@ -475,15 +515,15 @@ def test_measurement_in_the_world_matches_numpy():
         T[:3, :3] = [[np.cos(yaw), 0.0, np.sin(yaw)], [0.0, 1.0, 0.0], [-np.sin(yaw), 0.0, np.cos(yaw)]]
         T[:3, 3] = rng.normal(size=3) * 3.0
         R, r = T[:3, :3], T[:3, 3]
-        m = _measure(p, T, [7])
-        np.testing.assert_allclose(m.points_f, p @ R.T + r, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(m.front_f, R @ m.front_rig + r, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(m.centroid_f, R @ p.mean(axis=0) + r, rtol=0, atol=1e-12)
+        m = _measure(p, T)
+        np.testing.assert_allclose(m["points_f"], p @ R.T + r, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m["front_f"], R @ m["front_rig"] + r, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m["centroid_f"], R @ p.mean(axis=0) + r, rtol=0, atol=1e-12)
         lo, hi = p.min(axis=0), p.max(axis=0)
         corners = np.array([[x, 0.0, z] for x in (lo[0], hi[0]) for z in (lo[2], hi[2])]) @ R.T + r
-        np.testing.assert_allclose(m.foot_lo, corners[:, [0, 2]].min(axis=0), rtol=0, atol=1e-12)
-        np.testing.assert_allclose(m.foot_hi, corners[:, [0, 2]].max(axis=0), rtol=0, atol=1e-12)
-        assert m.source_ids == [7] and m.nearest == float(m.front_rig[2])
+        np.testing.assert_allclose(m["foot_lo"], corners[:, [0, 2]].min(axis=0), rtol=0, atol=1e-12)
+        np.testing.assert_allclose(m["foot_hi"], corners[:, [0, 2]].max(axis=0), rtol=0, atol=1e-12)
+        assert m["nearest"] == float(m["front_rig"][2])
 
 
 def test_selection_kernel_places_the_order_statistic():

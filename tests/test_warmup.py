@@ -50,13 +50,12 @@ def test_stream_kernels_are_ready_before_the_first_frame():
     assert warm["late"] == []
     for k in ("_colony", "_carry_over", "_gather"):
         assert warm["before"][f"quorumstereo.colony.{k}"] >= 1, k
-    for k in ("_measure_groups", "_kf_predict", "_kf_update", "_kf_nis"):
-        assert warm["before"][f"quorumstereo.tracking.{k}"] >= 1, k
+    assert warm["before"]["quorumstereo.tracking._track_frame"] >= 1
     for k in ("_finite_rows", "_add_points", "_apply_misses"):
         assert warm["before"][f"quorumstereo.worldmap.{k}"] >= 1, k
     # without the warm-up the same stream readies them inside the loop
     cold = _run("off")
-    assert {"quorumstereo.tracking._measure_groups", "quorumstereo.tracking._kf_update",
+    assert {"quorumstereo.tracking._track_frame",
             "quorumstereo.worldmap._add_points", "quorumstereo.colony._carry_over",
             "quorumstereo.colony._colony"} <= set(cold["late"])
 

@@ -43,6 +43,10 @@ keeps a track per physical obstacle:
   ``in_view = False``, for up to ``max_misses_out_of_view`` frames. An obstacle taken away in
   the middle of the view is still dropped after ``max_misses``.
 
+The tracks live in arrays, a row each, and a frame is one compiled call that does all of the
+above (:func:`_track_frame`): a stream frame's tracking costs about 0.1 ms (0.2-0.3 ms as Python
+objects and small numpy products, session 24), and a robot's loop pays it every frame.
+
 :func:`score_tracking` scores tracks against the ground truth of a rendered sequence
 (:mod:`quorumstereo.sequences`): nearest-distance error, id persistence, detection latency,
 velocity error.
@@ -50,10 +54,8 @@ velocity error.
 
 from __future__ import annotations
 
-import collections
-import copy
 import math
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, fields, replace
 from typing import Iterable, Sequence
 
 import numpy as np
@@ -292,33 +294,6 @@ class Track:
 
 
 # ---------------------------------------------------------------------- measurements
-@dataclass
-class _Measurement:
-    points: np.ndarray          # (n, 3) rig frame
-    front_rig: np.ndarray       # (3,)
-    centroid_rig: np.ndarray
-    bbox_min: np.ndarray
-    bbox_max: np.ndarray
-    nearest: float
-    front_f: np.ndarray         # (3,) in the filter's frame
-    centroid_f: np.ndarray
-    foot_lo: np.ndarray         # (2,) ground-plane footprint (x, z) in the filter's frame
-    foot_hi: np.ndarray
-    source_ids: list = field(default_factory=list)
-    uv: np.ndarray | None = None    # (n, 2) left pixels
-    disp: np.ndarray | None = None  # (n,) disparities
-    truncated: bool = False         # cut by the image border or the far end of the volume
-    points_f: np.ndarray | None = None  # (n, 3) the points in the filter's frame
-    cut: int = 0                    # cut by the side border of the stereo view: -1 on the left
-                                    # (the right image's left edge), +1 on the right, 2 both
-    x_q: tuple = (0.0, 0.0)         # 10th and 90th percentiles of the points' rig-frame x
-    anchored: bool = False          # its lateral position is taken from its edge away from the cut
-
-    @property
-    def at_side(self) -> bool:
-        return self.cut != 0
-
-
 # layout of the statistics of one obstacle's points (see _stats_into)
 _S_FRONT = slice(0, 3)    # median x, median y, robust nearest z
 _S_CENTROID = slice(3, 6)  # mean
@@ -520,8 +495,8 @@ def _measure_groups(ids, points, uv, disp, group_ids, T, has_T):
     """Each group's points (:func:`_group_stats`) and, with a pose (``has_T``), where they are in
     the filter's frame: ``(points, uv, disp, points_f, start, count, stats, geo)``, allocated
     here. ``points_f`` rows follow ``points``; ``geo[g]``: the front point and the centroid in
-    the filter's frame (3 each) and the footprint's least and largest ``(x, z)`` (2 each).
-    Without a pose ``points_f`` and ``geo`` are left empty."""
+    the filter's frame (3 each) and the footprint's least and largest ``(x, z)`` (2 each,
+    :func:`_geo_into`). Without a pose ``points_f`` and ``geo`` are left empty."""
     n = ids.shape[0]
     k = group_ids.shape[0]
     p_g = np.empty((n, 3))
@@ -535,23 +510,10 @@ def _measure_groups(ids, points, uv, disp, group_ids, T, has_T):
     pf = np.empty((n if has_T else 0, 3))
     geo = np.empty((k if has_T else 0, 10))
     if has_T:
-        c = np.empty(3)
         for g in range(k):
             if count[g] == 0:
                 continue
-            st = stats[g]
-            _to_frame(T, st[0], st[1], st[2], geo[g, 0:3])
-            _to_frame(T, st[3], st[4], st[5], geo[g, 3:6])
-            lo0, lo2, hi0, hi2 = st[6], st[8], st[9], st[11]
-            for q in range(4):  # the footprint's corners
-                _to_frame(T, lo0 if q < 2 else hi0, 0.0, lo2 if q % 2 == 0 else hi2, c)
-                if q == 0:
-                    geo[g, 6], geo[g, 7], geo[g, 8], geo[g, 9] = c[0], c[2], c[0], c[2]
-                else:
-                    geo[g, 6] = min(geo[g, 6], c[0])
-                    geo[g, 7] = min(geo[g, 7], c[2])
-                    geo[g, 8] = max(geo[g, 8], c[0])
-                    geo[g, 9] = max(geo[g, 9], c[2])
+            _geo_into(T, stats[g], geo[g])
             for j in range(start[g], start[g] + count[g]):
                 _to_frame(T, p_g[j, 0], p_g[j, 1], p_g[j, 2], pf[j])
     return p_g, uv_g, d_g, pf, start, count, stats, geo
@@ -560,74 +522,26 @@ def _measure_groups(ids, points, uv, disp, group_ids, T, has_T):
 _EYE4 = np.eye(4)
 
 
-def _measure(points: np.ndarray, T: np.ndarray | None, ids: list, uv=None, disp=None, width=None,
-             z_far=None, margin_px: float = 0.0, margin_m: float = 0.0) -> _Measurement:
-    """The measurement of an obstacle's finite points (n >= 1, 3), rig frame, seen from pose
-    ``T`` (the filter's frame; ``None``: the rig's)."""
+def _measure(points: np.ndarray, T: np.ndarray | None = None, uv=None, disp=None, *, width: float = 0.0,
+             z_far: float = math.inf, margin_px: float = 0.0, margin_m: float = 0.0) -> dict:
+    """The tracker's measurement (:func:`_meas_into`) of one obstacle's finite points
+    ``(n >= 1, 3)``, rig frame, seen from pose ``T`` (the filter's frame; ``None``: the rig's),
+    as a dict of its fields; ``uv`` and ``disp`` its pixels (without them no border cuts it)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
+    n = points.shape[0]
     with_px = uv is not None and disp is not None
-    if with_px:
-        uv_a, d_a = np.ascontiguousarray(uv, dtype=np.float64), np.ascontiguousarray(disp, dtype=np.float64)
-    else:  # the statistics take the pixels row by row with the points
-        uv_a, d_a = np.zeros((points.shape[0], 2)), np.zeros(points.shape[0])
-    _, _, _, pf, _, _, stats, geo = _measure_groups(
-        np.zeros(points.shape[0], np.int64), points, uv_a, d_a, np.zeros(1, np.int64),
-        _EYE4 if T is None else T, T is not None)
-    if not with_px:
-        stats[0, _S_U_RIGHT_MIN] = stats[0, _S_U_MAX] = np.nan  # as without pixels
-    return _measurement(points, uv if with_px else None, disp if with_px else None, pf if T is not None else None,
-                        stats[0], geo[0] if T is not None else None, ids, width, z_far, margin_px, margin_m)
-
-
-def _measurement(points, uv, disp, points_f, stats, geo, ids: list, width, z_far, margin_px: float,
-                 margin_m: float) -> _Measurement:
-    """A :class:`_Measurement` from an obstacle's points (and pixels), their statistics (a row
-    of :func:`_measure_groups`) and, with a pose, their ``points_f`` and ``geo`` row (``None``:
-    the filter runs in the rig frame)."""
-    front, cen, lo, hi = stats[_S_FRONT], stats[_S_CENTROID], stats[_S_LO], stats[_S_HI]
-    if geo is None:
-        front_f, cen_f = front, cen
-        foot_lo, foot_hi = np.array([lo[0], lo[2]]), np.array([hi[0], hi[2]])
-        points_f = points
-    else:
-        front_f, cen_f, foot_lo, foot_hi = geo[0:3], geo[3:6], geo[6:8], geo[8:10]
-    # cut by a side border of the stereo view: -1 the right image's left edge (the left of the
-    # view), +1 the left image's right edge, 2 both, 0 neither
-    cut = 0
-    if uv is not None and width is not None and uv.shape[0]:
-        left = float(stats[_S_U_RIGHT_MIN]) < margin_px
-        right = float(stats[_S_U_MAX]) > width - 1 - margin_px
-        cut = 2 if (left and right) else (-1 if left else (1 if right else 0))
-    # truncated: cut by a side border, or reaching the far end of the search
-    truncated = bool(cut) or (z_far is not None and float(hi[2]) > z_far - margin_m)
-    return _Measurement(points=points, front_rig=front, centroid_rig=cen, bbox_min=lo, bbox_max=hi,
-                        nearest=float(front[2]), front_f=front_f, centroid_f=cen_f,
-                        foot_lo=foot_lo, foot_hi=foot_hi, source_ids=list(ids),
-                        uv=uv, disp=disp, truncated=truncated, points_f=points_f, cut=cut,
-                        x_q=(float(stats[_S_XQ10]), float(stats[_S_XQ90])))
-
-
-def _anchored(m: _Measurement, edge: tuple[float, float], T: np.ndarray | None) -> _Measurement:
-    """A measurement cut by a side border, its lateral position taken from its other edge.
-
-    The part of an obstacle that a side border leaves in view is a sliver that shrinks (or
-    grows) as the obstacle slides out (or in); its median ``x`` slides with it, but its edge
-    away from the border is the obstacle's own. ``edge`` holds the offsets of the obstacle's
-    10th and 90th ``x`` percentiles from its median, from the last uncut measurement (or, for
-    an obstacle first seen cut, from its first: a fixed reference on it all the same).
-    """
-    if m.cut == -1:
-        x = m.x_q[1] - edge[1]
-    elif m.cut == 1:
-        x = m.x_q[0] + edge[0]
-    else:
-        return m
-    front = m.front_rig.copy()
-    front[0] = x
-    front_f = front if T is None else T[:3, :3] @ front + T[:3, 3]
-    m = copy.copy(m)  # dataclasses.replace, faster
-    m.front_rig, m.front_f, m.anchored = front, front_f, True
-    return m
+    uv_a = np.ascontiguousarray(uv, dtype=np.float64) if with_px else np.zeros((n, 2))
+    d_a = np.ascontiguousarray(disp, dtype=np.float64) if with_px else np.zeros(n)
+    _, _, _, pf, _, _, stats, _ = _measure_groups(np.zeros(n, np.int64), points, uv_a, d_a, np.zeros(1, np.int64),
+                                                  _EYE4 if T is None else T, T is not None)
+    mf, mi = np.empty(_NMF), np.zeros(_NMI, np.int64)
+    _meas_into(stats[0], _EYE4 if T is None else np.ascontiguousarray(T, dtype=np.float64), T is not None, with_px,
+               float(width), float(z_far), float(margin_px), float(margin_m), mf, mi, np.empty(10))
+    return {"front_rig": mf[_M_FRONT:_M_FRONT + 3], "centroid_rig": mf[_M_CEN:_M_CEN + 3],
+            "bbox_min": mf[_M_LO:_M_LO + 3], "bbox_max": mf[_M_HI:_M_HI + 3], "nearest": float(mf[_M_NEAR]),
+            "front_f": mf[_M_FF:_M_FF + 3], "centroid_f": mf[_M_CF:_M_CF + 3], "foot_lo": mf[_M_FLO:_M_FLO + 2],
+            "foot_hi": mf[_M_FHI:_M_FHI + 2], "x_q": tuple(mf[_M_XQ:_M_XQ + 2].tolist()), "cut": int(mi[_M_CUT]),
+            "truncated": bool(mi[_M_TRUNC]), "points_f": pf if T is not None else points}
 
 
 def share_in_view(points_in_rig: np.ndarray, rig, volume=None, *, margin_px: float = 0.0) -> float:
@@ -663,10 +577,6 @@ def share_in_view(points_in_rig: np.ndarray, rig, volume=None, *, margin_px: flo
     ok &= rig.in_view(uv, margin_px) & (u_r >= margin_px) & (u_r <= rig.width - 1 - margin_px)
     return float(ok.mean())
 
-
-def _footprint_gap(a_lo, a_hi, b_lo, b_hi) -> float:
-    d = np.maximum(0.0, np.maximum(a_lo - b_hi, b_lo - a_hi))
-    return float(math.hypot(d[0], d[1]))
 
 
 # ---------------------------------------------------------------------- filter
@@ -728,67 +638,557 @@ def _kf_nis(x, P, z, R):
     return (n0 * (s11 * n0 - s01 * n1) + n1 * (s00 * n1 - s10 * n0)) / (s00 * s11 - s01 * s10)
 
 
-class _KF:
-    """Constant-velocity Kalman filter on the ground plane, state ``(x, z, vx, vz)``."""
+# ---------------------------------------------------------------------- the tracker's kernel
+# The tracker's state lives in arrays, one row per track (rows 0 .. n - 1 in the order of the
+# tracks), updated in place by one compiled call a frame (:func:`_track_frame`):
+#   TX (C, 4) the filter's state (x, z, vx, vz) in its frame; TP (C, 4, 4) its covariance;
+#   TXp, TPp the same predicted to this frame;
+#   TF (C, _NTF) float64 and TI (C, _NTI) int64, the columns below;
+#   SP (C, view_memory_hits, _VIEW_POINTS, 3), SN (C, view_memory_hits), SF (C, view_memory_hits, 2):
+#   where it was seen over its last hits (at most _VIEW_POINTS points each, the filter's
+#   frame) and the filter's position then, oldest first from slot TI[_SHEAD] on;
+#   TS (C, S) the obstacle ids of its last measurement.
+(_F_Y, _F_NTYP, _F_EDGE0, _F_EDGE1, _F_COFF, _F_FLO, _F_FHI, _F_NEAR, _F_LO, _F_HI, _F_DT) = (
+    0, 1, 2, 3, 4, 7, 9, 11, 12, 15, 18)
+_NTF = 19
+(_I_UID, _I_ID, _I_TNS, _I_HITS, _I_MISS, _I_MIV, _I_INV, _I_AGE, _I_FIRST, _I_LAST, _I_CONF, _I_SEEN,
+ _I_CUT, _I_ANCH, _I_TRUNC, _I_N, _I_SHEAD, _I_SCOUNT, _I_NSRC) = range(19)
+_NTI = 19
+# a measurement: MF (K, _NMF) float64 and MI (K, _NMI) int64; MG (K, K) the groups it is made of
+# (in order: a fragment folded into it comes after), MI[_M_NG] of them
+(_M_FRONT, _M_CEN, _M_LO, _M_HI, _M_NEAR, _M_FF, _M_CF, _M_FLO, _M_FHI, _M_XQ) = (0, 3, 6, 9, 12, 13, 16, 19, 21, 23)
+_NMF = 25
+_M_N, _M_CUT, _M_TRUNC, _M_ANCH, _M_NG = range(5)
+_NMI = 5
+# the configuration, as one float64 vector (see ObstacleTracker._config_vector)
+(_C_GATE, _C_GATE_SIGMA, _C_GATE_MAX, _C_MERGE, _C_Q, _C_CUT_ACCEL, _C_MEAS_SIGMA, _C_V_SIGMA, _C_TRUNC_SIGMA,
+ _C_DEFAULT_DT, _C_IN_VIEW, _C_MARGIN_PX, _C_MARGIN_M, _C_CONFIRM_POINTS, _C_CONFIRM_HITS, _C_MAX_MISSES,
+ _C_MAX_MISSES_OOV, _C_TENT_MISSES, _C_MIN_POINTS) = range(19)
+_NCF = 19
+# the frame's camera and volume (see ObstacleTracker._view_vector)
+(_V_FX, _V_FY, _V_CX0, _V_CY0, _V_HALF_B, _V_FB, _V_DOFFS, _V_W, _V_H, _V_Z0, _V_Z1, _V_HAS_X, _V_X0, _V_X1,
+ _V_HAS_Y, _V_Y0, _V_Y1) = range(17)
+_NVF = 17
+# the tracks' records (see ObstacleTracker._record)
+_R_FRONT, _R_FRONT_W, _R_CEN, _R_CEN_W, _R_VEL, _R_LO, _R_HI, _R_VSIG, _R_NEAR = 0, 3, 6, 9, 12, 15, 18, 21, 22
+_NRF = 23
 
-    def __init__(self, xz: np.ndarray, R: np.ndarray, v_sigma: float):
-        self.x = np.array([xz[0], xz[1], 0.0, 0.0])
-        self.P = np.zeros((4, 4))
-        self.P[:2, :2] = R
-        self.P[2, 2] = self.P[3, 3] = v_sigma ** 2
 
-    def predicted(self, dt: float, q: float) -> tuple[np.ndarray, np.ndarray]:
-        x, P = np.empty(4), np.empty((4, 4))
-        _kf_predict(self.x, self.P, float(dt), float(q), x, P)
-        return x, P
+@njit(cache=True, nogil=True)
+def _geo_into(T, st, out):
+    """The front point and the centroid of statistics ``st`` (:func:`_stats_into`) moved by
+    ``T`` into the filter's frame (``out[0:3]``, ``out[3:6]``), and the least and largest
+    ``(x, z)`` of the four corners of its ground-plane footprint (``out[6:8]``, ``out[8:10]``)."""
+    _to_frame(T, st[0], st[1], st[2], out[0:3])
+    _to_frame(T, st[3], st[4], st[5], out[3:6])
+    c = np.empty(3)
+    lo0, lo2, hi0, hi2 = st[6], st[8], st[9], st[11]
+    for q in range(4):  # the footprint's corners
+        _to_frame(T, lo0 if q < 2 else hi0, 0.0, lo2 if q % 2 == 0 else hi2, c)
+        if q == 0:
+            out[6], out[7], out[8], out[9] = c[0], c[2], c[0], c[2]
+        else:
+            out[6] = min(out[6], c[0])
+            out[7] = min(out[7], c[2])
+            out[8] = max(out[8], c[0])
+            out[9] = max(out[9], c[2])
 
-    def update(self, x: np.ndarray, P: np.ndarray, z: np.ndarray, R: np.ndarray) -> None:
-        self.x, self.P = np.empty(4), np.empty((4, 4))
-        _kf_update(x, P, z, R, self.x, self.P)
+
+@njit(cache=True, nogil=True)
+def _meas_into(st, T, has_T, with_px, width, z_far, margin_px, margin_m, mf, mi, geo):
+    """A measurement (``mf``, ``mi``: :data:`_NMF`, :data:`_NMI`) from the statistics ``st`` of
+    its points and, with a pose (``has_T``), its place in the filter's frame (``geo``: scratch
+    of 10). ``with_px``: the statistics hold its pixels' bounds (a side border may cut it)."""
+    for c in range(3):
+        mf[_M_FRONT + c] = st[c]
+        mf[_M_CEN + c] = st[3 + c]
+        mf[_M_LO + c] = st[6 + c]
+        mf[_M_HI + c] = st[9 + c]
+    mf[_M_NEAR] = st[2]
+    if has_T:
+        _geo_into(T, st, geo)
+        for c in range(3):
+            mf[_M_FF + c] = geo[c]
+            mf[_M_CF + c] = geo[3 + c]
+        mf[_M_FLO], mf[_M_FLO + 1], mf[_M_FHI], mf[_M_FHI + 1] = geo[6], geo[7], geo[8], geo[9]
+    else:
+        for c in range(3):
+            mf[_M_FF + c] = st[c]
+            mf[_M_CF + c] = st[3 + c]
+        mf[_M_FLO], mf[_M_FLO + 1], mf[_M_FHI], mf[_M_FHI + 1] = st[6], st[8], st[9], st[11]
+    mf[_M_XQ], mf[_M_XQ + 1] = st[_S_XQ10], st[_S_XQ90]
+    # cut by a side border of the stereo view: -1 the right image's left edge (the left of the
+    # view), +1 the left image's right edge, 2 both, 0 neither
+    cut = 0
+    if with_px:
+        left = st[_S_U_RIGHT_MIN] < margin_px
+        right = st[_S_U_MAX] > width - 1 - margin_px
+        cut = 2 if (left and right) else (-1 if left else (1 if right else 0))
+    mi[_M_CUT] = cut
+    # truncated: cut by a side border, or reaching the far end of the search
+    mi[_M_TRUNC] = 1 if (cut != 0 or st[11] > z_far - margin_m) else 0
+    mi[_M_ANCH] = 0
 
 
-class _TrackState:
-    def __init__(self, uid: int, m: _Measurement, R: np.ndarray, t_ns: int, cfg: TrackerConfig):
-        self.uid = uid
-        self.id = -1
-        self.kf = _KF(m.front_f[[0, 2]], R, cfg.init_velocity_sigma_mps)
-        self.t_ns = t_ns
-        self.y = float(m.front_f[1])
-        self.hits = 1
-        self.misses = 0
-        self.misses_in_view = 0
-        self.in_view = True
-        self.age = 1
-        self.first_ns = t_ns
-        self.last_ns = t_ns
-        self.confirmed = False
-        self.seen_at: collections.deque = collections.deque(maxlen=cfg.view_memory_hits)
-        self.n_typical = float(m.points.shape[0])  # running mean of its measurements' point counts
+@njit(cache=True, nogil=True)
+def _meas_cov(mf, mi, T, has_T, cf, R):
+    """Measurement noise ``R`` (2, 2) of a measurement's front point ``(x, z)``, in the filter's
+    frame (``T`` rotates the rig's ground plane into it when ``has_T``)."""
+    z = max(mf[_M_FRONT + 2], 0.2)
+    s_z = cf[_C_MEAS_SIGMA] * z * z + 0.01
+    s_x = cf[_C_MEAS_SIGMA] * z + 0.02
+    if mi[_M_ANCH]:  # cut by a side border, placed by its other edge
+        s_x = 2.0 * s_x
+    elif mi[_M_TRUNC]:  # the visible part slides along the border: its lateral position says little
+        s_x = max(s_x, cf[_C_TRUNC_SIGMA])
+    vx, vz = s_x * s_x, s_z * s_z
+    if not has_T:
+        R[0, 0], R[0, 1], R[1, 0], R[1, 1] = vx, 0.0, 0.0, vz
+        return
+    g00, g01, g10, g11 = T[0, 0], T[0, 2], T[2, 0], T[2, 2]  # G diag(vx, vz) G^T
+    a0, a1, b0, b1 = g00 * vx, g01 * vz, g10 * vx, g11 * vz
+    R[0, 0], R[0, 1] = a0 * g00 + a1 * g01, a0 * g10 + a1 * g11
+    R[1, 0], R[1, 1] = b0 * g00 + b1 * g01, b0 * g10 + b1 * g11
+
+
+@njit(cache=True, nogil=True)
+def _gap(a_lo0, a_lo1, a_hi0, a_hi1, b_lo0, b_lo1, b_hi0, b_hi1):
+    """Ground-plane gap between two footprints (0 when they overlap)."""
+    d0 = max(0.0, max(a_lo0 - b_hi0, b_lo0 - a_hi0))
+    d1 = max(0.0, max(a_lo1 - b_hi1, b_lo1 - a_hi1))
+    return math.hypot(d0, d1)
+
+
+@njit(cache=True, nogil=True)
+def _gather_groups(groups, ng, start, count, p_g, uv_g, d_g, pts, uv, disp):
+    """The rows of groups ``groups[:ng]`` of the grouped points, one after the other, into
+    ``pts``, ``uv`` and ``disp``; returns how many."""
+    n = 0
+    for a in range(ng):
+        g = groups[a]
+        for r in range(start[g], start[g] + count[g]):
+            for c in range(3):
+                pts[n, c] = p_g[r, c]
+            uv[n, 0] = uv_g[r, 0]
+            uv[n, 1] = uv_g[r, 1]
+            disp[n] = d_g[r]
+            n += 1
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _in_view(px, py, pz, vw, margin):
+    """Whether a rig-frame point lies where the colony can match it (:func:`share_in_view`)."""
+    if not (pz > 1e-6 and pz >= vw[_V_Z0] and pz <= vw[_V_Z1]):
+        return False
+    if vw[_V_HAS_X] != 0.0 and not (px >= vw[_V_X0] and px <= vw[_V_X1]):
+        return False
+    if vw[_V_HAS_Y] != 0.0 and not (py >= vw[_V_Y0] and py <= vw[_V_Y1]):
+        return False
+    u = vw[_V_FX] * (px + vw[_V_HALF_B]) / pz + vw[_V_CX0]
+    v = vw[_V_CY0] - vw[_V_FY] * py / pz
+    d = vw[_V_FB] / pz - vw[_V_DOFFS]
+    u_r = u - d
+    w1 = vw[_V_W] - 1 - margin
+    return (u >= margin and u <= w1 and v >= margin and v <= vw[_V_H] - 1 - margin
+            and u_r >= margin and u_r <= w1)
+
+
+@njit(cache=True, nogil=True)
+def _predicted_in_view(i, TXp, TI, SP, SN, SF, T, has_T, vw, cf):
+    """Whether the points track ``i`` was seen at over its last hits, moved with its
+    prediction (and into this frame's rig frame), would be in the stereo view now (so that
+    not seeing it is a miss)."""
+    if TI[i, _I_CUT] != 0:
+        # last seen cut by the side border, and now not at all: it slid out of the view
+        # (the points seen on a sliver at the border are no guide: the filter follows the
+        # sliver as it slides, and would predict them back into the view)
+        return False
+    hm = SN.shape[1]
+    total = 0
+    inside = 0
+    for a in range(TI[i, _I_SCOUNT]):
+        s = (TI[i, _I_SHEAD] + a) % hm
+        o0 = TXp[i, 0] - SF[i, s, 0]
+        o2 = TXp[i, 1] - SF[i, s, 1]
+        for k in range(SN[i, s]):
+            p0 = SP[i, s, k, 0] + o0
+            p1 = SP[i, s, k, 1] + 0.0
+            p2 = SP[i, s, k, 2] + o2
+            if has_T:  # world -> the current rig frame: R^T (p - r)
+                a0, a1, a2 = p0 - T[0, 3], p1 - T[1, 3], p2 - T[2, 3]
+                p0, p1, p2 = (a0 * T[0, 0] + a1 * T[1, 0] + a2 * T[2, 0], a0 * T[0, 1] + a1 * T[1, 1] + a2 * T[2, 1],
+                              a0 * T[0, 2] + a1 * T[1, 2] + a2 * T[2, 2])
+            total += 1
+            if _in_view(p0, p1, p2, vw, cf[_C_MARGIN_PX]):
+                inside += 1
+    if total == 0:
+        return True
+    return inside / total >= cf[_C_IN_VIEW]
+
+
+@njit(cache=True, nogil=True)
+def _store(i, mf, mi, src, nsrc, pf, n, TX, TF, TI, SP, SN, SF, TS):
+    """Track ``i`` takes measurement ``mf``/``mi`` (obstacle ids ``src[:nsrc]``, its ``n`` points
+    in the filter's frame ``pf``) as its last, after the filter's update."""
+    TF[i, _F_NEAR] = mf[_M_NEAR]
+    for c in range(3):
+        TF[i, _F_LO + c] = mf[_M_LO + c]
+        TF[i, _F_HI + c] = mf[_M_HI + c]
+        TF[i, _F_COFF + c] = mf[_M_CF + c] - mf[_M_FF + c]
+    TF[i, _F_FLO] = mf[_M_FLO] - mf[_M_FF]
+    TF[i, _F_FLO + 1] = mf[_M_FLO + 1] - mf[_M_FF + 2]
+    TF[i, _F_FHI] = mf[_M_FHI] - mf[_M_FF]
+    TF[i, _F_FHI + 1] = mf[_M_FHI + 1] - mf[_M_FF + 2]
+    TI[i, _I_N] = n
+    TI[i, _I_CUT] = mi[_M_CUT]
+    TI[i, _I_ANCH] = mi[_M_ANCH]
+    TI[i, _I_TRUNC] = mi[_M_TRUNC]
+    TI[i, _I_NSRC] = nsrc
+    for a in range(nsrc):
+        TS[i, a] = src[a]
+    # where it was seen: at most _VIEW_POINTS of its points (every step-th), and the filter's
+    # position now; the oldest of a full memory makes room
+    hm = SN.shape[1]
+    if TI[i, _I_SCOUNT] == hm:
+        s = TI[i, _I_SHEAD]
+        TI[i, _I_SHEAD] = (s + 1) % hm
+    else:
+        s = (TI[i, _I_SHEAD] + TI[i, _I_SCOUNT]) % hm
+        TI[i, _I_SCOUNT] += 1
+    step = 1 if n <= _VIEW_POINTS else -(-n // _VIEW_POINTS)
+    k = 0
+    for r in range(0, n, step):
+        for c in range(3):
+            SP[i, s, k, c] = pf[r, c]
+        k += 1
+    SN[i, s] = k
+    SF[i, s, 0] = TX[i, 0]
+    SF[i, s, 1] = TX[i, 1]
+
+
+@njit(cache=True, nogil=True)
+def _move_track(a, b, TX, TP, TF, TI, SP, SN, SF, TS):
+    """Row ``a`` of every track array into row ``b``."""
+    TX[b] = TX[a]
+    TP[b] = TP[a]
+    TF[b] = TF[a]
+    TI[b] = TI[a]
+    for s in range(TI[a, _I_SCOUNT]):
+        q = (TI[a, _I_SHEAD] + s) % SN.shape[1]
+        SN[b, q] = SN[a, q]
+        SF[b, q] = SF[a, q]
+        for k in range(SN[a, q]):
+            SP[b, q, k] = SP[a, q, k]
+    for s in range(TI[a, _I_NSRC]):
+        TS[b, s] = TS[a, s]
+
+
+@njit(cache=True, nogil=True)
+def _track_frame(ids, points, uv, disp, group_ids, T, has_pose, has_T, t_ns, cf, vw, n, counters,
+                 TX, TP, TXp, TPp, TF, TI, SP, SN, SF, TS, p_g, uv_g, d_g, pf, which, buf, start, count, stats,
+                 MF, MI, MG, src, pairs, acc_i, acc_j, t_of, m_of, absorbed, RF):
+    """One frame of :class:`ObstacleTracker`: measure, predict, associate, fold fragments,
+    update, start and end tracks, in place on the track arrays (rows ``0 .. n - 1``; the
+    capacity must hold ``n + len(group_ids)``). Returns the new number of tracks; their
+    records (the points in the rig frame and the world, the velocity's deviation) in ``RF``.
+
+    ``ids``, ``points``, ``uv``, ``disp``: the frame's points and their obstacle ids;
+    ``group_ids``: the frame's obstacles, in order; ``T``: the rig's pose (``has_pose``: one is
+    given, and -1 is returned, nothing changed, unless it is finite; ``has_T``: the filter runs
+    in the world frame, which ``T`` moves the rig into); ``cf``, ``vw``: the configuration and the frame's view
+    (:meth:`ObstacleTracker._config_vector`, :meth:`ObstacleTracker._view_vector`);
+    ``counters``: the next track uid and id (updated). The rest is scratch, sized by the caller.
+    """
+    if has_pose:
+        for a in range(4):
+            for b in range(4):
+                if not math.isfinite(T[a, b]):
+                    return -1  # before anything changes
+    k = group_ids.shape[0]
+    width = vw[_V_W]
+    z_far = vw[_V_Z1]
+    geo = np.empty(10)
+    Rm = np.empty((2, 2))
+    z2 = np.empty(2)
+    # measurements: each obstacle's finite points, their statistics and their place in the
+    # filter's frame
+    _group_stats(ids, points, uv, disp, group_ids, which, p_g, uv_g, d_g, start, count, buf, stats)
+    if has_T:
+        for g in range(k):
+            for r in range(start[g], start[g] + count[g]):
+                _to_frame(T, p_g[r, 0], p_g[r, 1], p_g[r, 2], pf[r])
+    else:
+        for g in range(k):
+            for r in range(start[g], start[g] + count[g]):
+                for c in range(3):
+                    pf[r, c] = p_g[r, c]
+    nm = 0
+    for g in range(k):
+        if count[g] < cf[_C_MIN_POINTS]:
+            continue
+        _meas_into(stats[g], T, has_T, True, width, z_far, cf[_C_MARGIN_PX], cf[_C_MARGIN_M], MF[nm], MI[nm], geo)
+        MI[nm, _M_N] = count[g]
+        MG[nm, 0] = g
+        MI[nm, _M_NG] = 1
+        nm += 1
+    # predict
+    q = cf[_C_Q]
+    for i in range(n):
+        dt = (t_ns - TI[i, _I_TNS]) * 1e-9
+        if dt <= 0:
+            dt = cf[_C_DEFAULT_DT] if TI[i, _I_TNS] != t_ns else 0.0
+        _kf_predict(TX[i], TP[i], dt, q, TXp[i], TPp[i])
+        TF[i, _F_DT] = dt
+    # associate, nearest first, confirmed tracks preferred
+    npair = 0
+    for i in range(n):
+        s = math.sqrt(max(TPp[i, 0, 0], TPp[i, 1, 1]))
+        gate = min(max(cf[_C_GATE], cf[_C_GATE_SIGMA] * s), max(cf[_C_GATE], cf[_C_GATE_MAX]))
+        for j in range(nm):
+            d = math.hypot(MF[j, _M_FF] - TXp[i, 0], MF[j, _M_FF + 2] - TXp[i, 1])
+            if d <= gate:
+                pairs[npair, 0] = d + (0.0 if TI[i, _I_CONF] else 0.05)
+                pairs[npair, 1] = i
+                pairs[npair, 2] = j
+                npair += 1
+    for a in range(1, npair):  # insertion sort on (key, track, measurement)
+        b = a
+        while b > 0 and (pairs[b, 0] < pairs[b - 1, 0] or (pairs[b, 0] == pairs[b - 1, 0] and (
+                pairs[b, 1] < pairs[b - 1, 1] or (pairs[b, 1] == pairs[b - 1, 1] and pairs[b, 2] < pairs[b - 1, 2])))):
+            for c in range(3):
+                pairs[b, c], pairs[b - 1, c] = pairs[b - 1, c], pairs[b, c]
+            b -= 1
+    for i in range(n):
+        t_of[i] = -1
+    for j in range(nm):
+        m_of[j] = -1
+        absorbed[j] = False
+    nacc = 0
+    for a in range(npair):
+        i, j = int(pairs[a, 1]), int(pairs[a, 2])
+        if t_of[i] >= 0 or m_of[j] >= 0:
+            continue
+        t_of[i] = j
+        m_of[j] = i
+        acc_i[nacc] = i
+        acc_j[nacc] = j
+        nacc += 1
+    # fold fragments into the measurement their track took
+    if cf[_C_MERGE] > 0 and nacc > 0:
+        for j in range(nm):
+            if m_of[j] >= 0:
+                continue
+            best_g = 0.0
+            best_i = -1
+            for a in range(nacc):  # in the order they were taken
+                i, jj = acc_i[a], acc_j[a]
+                # the track's predicted footprint, and the footprint of what it took
+                g1 = _gap(MF[j, _M_FLO], MF[j, _M_FLO + 1], MF[j, _M_FHI], MF[j, _M_FHI + 1],
+                          MF[jj, _M_FLO], MF[jj, _M_FLO + 1], MF[jj, _M_FHI], MF[jj, _M_FHI + 1])
+                g2 = _gap(MF[j, _M_FLO], MF[j, _M_FLO + 1], MF[j, _M_FHI], MF[j, _M_FHI + 1],
+                          TXp[i, 0] + TF[i, _F_FLO], TXp[i, 1] + TF[i, _F_FLO + 1],
+                          TXp[i, 0] + TF[i, _F_FHI], TXp[i, 1] + TF[i, _F_FHI + 1])
+                gp = min(g1, g2)
+                if gp <= cf[_C_MERGE] and (best_i < 0 or gp < best_g):
+                    best_g = gp
+                    best_i = i
+            if best_i >= 0:
+                absorbed[j] = True
+                jj = t_of[best_i]
+                ng = MI[jj, _M_NG]
+                for a in range(MI[j, _M_NG]):
+                    MG[jj, ng + a] = MG[j, a]
+                ng += MI[j, _M_NG]
+                MI[jj, _M_NG] = ng
+                # the merged points (scratch after the grouped ones: rows n_pts ..) and their
+                # statistics
+                n_pts = ids.shape[0]
+                nn = _gather_groups(MG[jj], ng, start, count, p_g, uv_g, d_g, p_g[n_pts:], uv_g[n_pts:], d_g[n_pts:])
+                _stats_into(p_g[n_pts:n_pts + nn], uv_g[n_pts:n_pts + nn], d_g[n_pts:n_pts + nn], buf,
+                            stats[k])
+                _meas_into(stats[k], T, has_T, True, width, z_far, cf[_C_MARGIN_PX], cf[_C_MARGIN_M], MF[jj],
+                           MI[jj], geo)
+                MI[jj, _M_N] = nn
+    # update
+    w = 0
+    n_pts = ids.shape[0]
+    for i in range(n):
+        j = t_of[i]
+        strong_hit = False
+        if j >= 0:
+            mf = MF[j]
+            mi = MI[j]
+            cut = mi[_M_CUT]
+            if cut != 0:
+                if cut == -1 or cut == 1:  # placed laterally by its edge away from the cut
+                    x = mf[_M_XQ + 1] - TF[i, _F_EDGE1] if cut == -1 else mf[_M_XQ] + TF[i, _F_EDGE0]
+                    mf[_M_FRONT] = x
+                    if has_T:
+                        _to_frame(T, mf[_M_FRONT], mf[_M_FRONT + 1], mf[_M_FRONT + 2], mf[_M_FF:_M_FF + 3])
+                    else:
+                        mf[_M_FF] = x
+                    mi[_M_ANCH] = 1
+            else:
+                if TI[i, _I_ANCH] and (TI[i, _I_CUT] == -1 or TI[i, _I_CUT] == 1):
+                    # seen whole again after being placed by its edge: the filter followed
+                    # that edge's reference, which moves to the median now (no motion)
+                    if TI[i, _I_CUT] == -1:
+                        ref = mf[_M_XQ + 1] - TF[i, _F_EDGE1]
+                    else:
+                        ref = mf[_M_XQ] + TF[i, _F_EDGE0]
+                    dx = mf[_M_FRONT] - ref
+                    if has_T:
+                        TXp[i, 0] += dx * T[0, 0]
+                        TXp[i, 1] += dx * T[2, 0]
+                    else:
+                        TXp[i, 0] += dx
+                if mi[_M_N] >= _EDGE_MIN_POINTS:
+                    TF[i, _F_EDGE0] = mf[_M_FRONT] - mf[_M_XQ]
+                    TF[i, _F_EDGE1] = mf[_M_XQ + 1] - mf[_M_FRONT]
+            _meas_cov(mf, mi, T, has_T, cf, Rm)
+            nj = mi[_M_N]
+            ntyp = TF[i, _F_NTYP]
+            partial = nj < _PARTIAL_SHARE * ntyp
+            if partial:
+                # a few of its usual points: a part of it (what is left of it at a border,
+                # another face), which says little about where the whole of it is
+                f = ntyp / nj
+                for a in range(2):
+                    for b in range(2):
+                        Rm[a, b] = Rm[a, b] * f
+            TF[i, _F_NTYP] = ntyp + (_N_TYPICAL_RATE_PARTIAL if partial else _N_TYPICAL_RATE) * (nj - ntyp)
+            if cut != 0:
+                # while a side border cuts it, what is seen of it changes as it slides: the
+                # step into this frame gets the process noise of a less steady motion
+                _kf_predict(TX[i], TP[i], TF[i, _F_DT], q * cf[_C_CUT_ACCEL] ** 2, TXp[i], TPp[i])
+            z2[0] = mf[_M_FF]
+            z2[1] = mf[_M_FF + 2]
+            if TI[i, _I_CONF]:
+                # a measurement far from the prediction (another face of it) is trusted less
+                nis = _kf_nis(TXp[i], TPp[i], z2, Rm)
+                if nis > _NIS_MAX:
+                    f = nis / _NIS_MAX
+                    for a in range(2):
+                        for b in range(2):
+                            Rm[a, b] = Rm[a, b] * f
+            _kf_update(TXp[i], TPp[i], z2, Rm, TX[i], TP[i])
+            strong_hit = cf[_C_CONFIRM_POINTS] >= 0 and nj >= cf[_C_CONFIRM_POINTS]
+            TF[i, _F_Y] = 0.7 * TF[i, _F_Y] + 0.3 * mf[_M_FF + 1]
+            ns = 0
+            for a in range(mi[_M_NG]):
+                src[ns] = group_ids[MG[j, a]]
+                ns += 1
+            if mi[_M_NG] == 1:
+                g = MG[j, 0]
+                _store(i, mf, mi, src, ns, pf[start[g]:start[g] + count[g]], count[g], TX, TF, TI, SP, SN, SF, TS)
+            else:  # a merged measurement: its points in the filter's frame, in its groups' order
+                nn = _gather_groups(MG[j], mi[_M_NG], start, count, pf, uv_g, d_g, pf[n_pts:], uv_g[n_pts:],
+                                    d_g[n_pts:])
+                _store(i, mf, mi, src, ns, pf[n_pts:n_pts + nn], nn, TX, TF, TI, SP, SN, SF, TS)
+            TI[i, _I_HITS] += 1
+            TI[i, _I_MISS] = 0
+            TI[i, _I_LAST] = t_ns
+            TI[i, _I_SEEN] = 1
+            TI[i, _I_MIV] = 0
+            TI[i, _I_INV] = 1
+        else:
+            TX[i] = TXp[i]
+            TP[i] = TPp[i]
+            TI[i, _I_MISS] += 1
+            TI[i, _I_SEEN] = 0
+            inv = _predicted_in_view(i, TXp, TI, SP, SN, SF, T, has_T, vw, cf)
+            TI[i, _I_INV] = 1 if inv else 0
+            TI[i, _I_MIV] += TI[i, _I_INV]
+        TI[i, _I_TNS] = t_ns
+        TI[i, _I_AGE] += 1
+        if not TI[i, _I_CONF] and (TI[i, _I_HITS] >= cf[_C_CONFIRM_HITS] or strong_hit):
+            TI[i, _I_CONF] = 1
+            TI[i, _I_ID] = counters[1]
+            counters[1] += 1
+        if TI[i, _I_CONF]:
+            keep = (TI[i, _I_MIV] <= cf[_C_MAX_MISSES]
+                    and TI[i, _I_MISS] <= max(cf[_C_MAX_MISSES], cf[_C_MAX_MISSES_OOV]))
+        else:
+            keep = TI[i, _I_MISS] <= cf[_C_TENT_MISSES]
+        if keep:
+            if w != i:
+                _move_track(i, w, TX, TP, TF, TI, SP, SN, SF, TS)
+            w += 1
+    # new tracks
+    for j in range(nm):
+        if m_of[j] >= 0 or absorbed[j]:
+            continue
+        i = w
+        w += 1
+        mf = MF[j]
+        mi = MI[j]
+        _meas_cov(mf, mi, T, has_T, cf, Rm)
+        TX[i, 0], TX[i, 1], TX[i, 2], TX[i, 3] = mf[_M_FF], mf[_M_FF + 2], 0.0, 0.0
+        for a in range(4):
+            for b in range(4):
+                TP[i, a, b] = 0.0
+        TP[i, 0, 0], TP[i, 0, 1], TP[i, 1, 0], TP[i, 1, 1] = Rm[0, 0], Rm[0, 1], Rm[1, 0], Rm[1, 1]
+        TP[i, 2, 2] = TP[i, 3, 3] = cf[_C_V_SIGMA] ** 2
+        TI[i, _I_UID] = counters[0]
+        counters[0] += 1
+        TI[i, _I_ID] = -1
+        TI[i, _I_TNS] = t_ns
+        TF[i, _F_Y] = mf[_M_FF + 1]
+        TI[i, _I_HITS] = 1
+        TI[i, _I_MISS] = 0
+        TI[i, _I_MIV] = 0
+        TI[i, _I_INV] = 1
+        TI[i, _I_AGE] = 1
+        TI[i, _I_FIRST] = t_ns
+        TI[i, _I_LAST] = t_ns
+        TI[i, _I_CONF] = 0
+        TI[i, _I_SEEN] = 1
+        TI[i, _I_SHEAD] = 0
+        TI[i, _I_SCOUNT] = 0
+        nj = mi[_M_N]
+        TF[i, _F_NTYP] = float(nj)  # running mean of its measurements' point counts
         # offsets of its 10th and 90th x percentiles from its median x: from its first
-        # measurement, then from the last uncut one (see _anchored)
-        self.edge = (float(m.front_rig[0]) - m.x_q[0], m.x_q[1] - float(m.front_rig[0]))
-        self._store(m)
-        self.pred = None
-
-    def _store(self, m: _Measurement) -> None:
-        self.last = m
-        # where it was seen over its last few hits (the filter's frame, at most _VIEW_POINTS
-        # points each), with the filter's position then (called after the update): what "in
-        # view" is judged on. The filter's, not the measured front point: the front of a
-        # sliver cut by the border lies off the obstacle's, and the points do not move with it
-        pts = m.points_f if m.points_f is not None else np.zeros((0, 3))
-        if pts.shape[0] > _VIEW_POINTS:
-            pts = pts[::-(-pts.shape[0] // _VIEW_POINTS)]
-        self.seen_at.append((pts, self.kf.x[:2].copy()))
-        self.centroid_offset = m.centroid_f - m.front_f
-        xz = m.front_f[::2]
-        self.foot_lo = m.foot_lo - xz
-        self.foot_hi = m.foot_hi - xz
+        # measurement, then from the last uncut one
+        TF[i, _F_EDGE0] = mf[_M_FRONT] - mf[_M_XQ]
+        TF[i, _F_EDGE1] = mf[_M_XQ + 1] - mf[_M_FRONT]
+        g = MG[j, 0]
+        src[0] = group_ids[g]
+        _store(i, mf, mi, src, 1, pf[start[g]:start[g] + count[g]], count[g], TX, TF, TI, SP, SN, SF, TS)
+        if cf[_C_CONFIRM_HITS] <= 1 or (cf[_C_CONFIRM_POINTS] >= 0 and nj >= cf[_C_CONFIRM_POINTS]):
+            TI[i, _I_CONF] = 1
+            TI[i, _I_ID] = counters[1]
+            counters[1] += 1
+    # records: the filtered front point and centroid in the rig frame and the world
+    for i in range(w):
+        f0, f1, f2 = TX[i, 0], TF[i, _F_Y], TX[i, 1]
+        c0, c1, c2 = f0 + TF[i, _F_COFF], f1 + TF[i, _F_COFF + 1], f2 + TF[i, _F_COFF + 2]
+        if has_T:
+            a0, a1, a2 = f0 - T[0, 3], f1 - T[1, 3], f2 - T[2, 3]
+            b0, b1, b2 = c0 - T[0, 3], c1 - T[1, 3], c2 - T[2, 3]
+            for r in range(3):
+                RF[i, _R_FRONT + r] = a0 * T[0, r] + a1 * T[1, r] + a2 * T[2, r]
+                RF[i, _R_CEN + r] = b0 * T[0, r] + b1 * T[1, r] + b2 * T[2, r]
+            RF[i, _R_FRONT_W], RF[i, _R_FRONT_W + 1], RF[i, _R_FRONT_W + 2] = f0, f1, f2
+            RF[i, _R_CEN_W], RF[i, _R_CEN_W + 1], RF[i, _R_CEN_W + 2] = c0, c1, c2
+        else:
+            RF[i, _R_FRONT], RF[i, _R_FRONT + 1], RF[i, _R_FRONT + 2] = f0, f1, f2
+            RF[i, _R_CEN], RF[i, _R_CEN + 1], RF[i, _R_CEN + 2] = c0, c1, c2
+        RF[i, _R_VEL], RF[i, _R_VEL + 1], RF[i, _R_VEL + 2] = TX[i, 2], 0.0, TX[i, 3]
+        for c in range(3):
+            RF[i, _R_LO + c] = TF[i, _F_LO + c]
+            RF[i, _R_HI + c] = TF[i, _F_HI + c]
+        RF[i, _R_VSIG] = math.sqrt(max(0.0, 0.5 * (TP[i, 2, 2] + TP[i, 3, 3])))
+        RF[i, _R_NEAR] = TF[i, _F_NEAR]
+    return w
 
 
 # ---------------------------------------------------------------------- tracker
 class ObstacleTracker:
     """Keeps ids, velocities and hysteresis for the obstacles of a stream.
+
+    The tracks live in arrays, one row each, and a frame is one compiled call
+    (:func:`_track_frame`); the :class:`Track` records are made from them.
 
     Parameters
     ----------
@@ -807,6 +1207,8 @@ class ObstacleTracker:
         self.config = config or TrackerConfig()
         if not isinstance(self.config, TrackerConfig):
             raise TypeError(f"config must be a TrackerConfig, got {type(self.config).__name__}")
+        self._cf = self._config_vector(self.config)
+        self._view_key = None
         self.reset()
         from .warmup import warm_up
 
@@ -814,14 +1216,18 @@ class ObstacleTracker:
 
     def reset(self) -> None:
         """Forget every track (ids start again at 0)."""
-        self._tracks: list[_TrackState] = []
-        self._next_uid = 0
-        self._next_id = 0
+        self._n = 0
+        self._counters = np.zeros(2, np.int64)  # the next track's uid, the next confirmed track's id
         self._frame: str | None = None
         self._last_T: np.ndarray | None = None
         self._last_t: int | None = None
         self.frames = 0
         self._all: list[Track] = []
+        self._tracks_cap = 0
+        self._groups_cap = 0
+        self._points_cap = 0
+        self._pairs = np.zeros((0, 3))
+        self._grow(8, 4, 256)
 
     @property
     def frame(self) -> str | None:
@@ -831,33 +1237,85 @@ class ObstacleTracker:
     @property
     def ids_issued(self) -> int:
         """How many tracks have been confirmed (and given an id) since the last reset."""
-        return self._next_id
+        return int(self._counters[1])
 
     def all_tracks(self) -> list[Track]:
         """Every live track of the last frame, tentative ones included."""
         return list(self._all)
 
     @staticmethod
-    def _strong(m: _Measurement, cfg: TrackerConfig) -> bool:
-        """Whether measurement ``m`` alone confirms a track (``confirm_points``)."""
-        return cfg.confirm_points is not None and m.points.shape[0] >= cfg.confirm_points
+    def _config_vector(cfg: TrackerConfig) -> np.ndarray:
+        v = np.empty(_NCF)
+        v[_C_GATE], v[_C_GATE_SIGMA], v[_C_GATE_MAX] = cfg.gate_m, cfg.gate_sigma, cfg.gate_max_m
+        v[_C_MERGE], v[_C_Q], v[_C_CUT_ACCEL] = cfg.merge_gap_m, cfg.accel_sigma_mps2 ** 2, cfg.cut_accel_factor
+        v[_C_MEAS_SIGMA], v[_C_V_SIGMA] = cfg.meas_sigma_m, cfg.init_velocity_sigma_mps
+        v[_C_TRUNC_SIGMA], v[_C_DEFAULT_DT], v[_C_IN_VIEW] = cfg.truncated_sigma_m, cfg.default_dt_s, cfg.in_view_share
+        v[_C_MARGIN_PX], v[_C_MARGIN_M] = cfg.border_margin_px, cfg.far_margin_m
+        v[_C_CONFIRM_POINTS] = -1.0 if cfg.confirm_points is None else cfg.confirm_points
+        v[_C_CONFIRM_HITS], v[_C_MAX_MISSES] = cfg.confirm_hits, cfg.max_misses
+        v[_C_MAX_MISSES_OOV], v[_C_TENT_MISSES] = cfg.max_misses_out_of_view, cfg.tentative_max_misses
+        v[_C_MIN_POINTS] = cfg.min_points
+        return v
 
-    def _meas_cov(self, m: _Measurement, G: tuple | None) -> np.ndarray:
-        """Measurement noise of ``m``'s front point (x, z), in the filter's frame; ``G``
-        (``g00, g01, g10, g11``) rotates the rig's ground plane into it (``None``: the rig frame)."""
-        z = max(float(m.front_rig[2]), 0.2)
-        s_z = self.config.meas_sigma_m * z * z + 0.01
-        s_x = self.config.meas_sigma_m * z + 0.02
-        if m.anchored:  # cut by a side border, placed by its other edge
-            s_x = 2.0 * s_x
-        elif m.truncated:  # the visible part slides along the border: its lateral position says little
-            s_x = max(s_x, self.config.truncated_sigma_m)
-        vx, vz = s_x ** 2, s_z ** 2
-        if G is None:
-            return np.array([[vx, 0.0], [0.0, vz]])
-        g00, g01, g10, g11 = G  # G diag(vx, vz) G^T
-        a0, a1, b0, b1 = g00 * vx, g01 * vz, g10 * vx, g11 * vz
-        return np.array([[a0 * g00 + a1 * g01, a0 * g10 + a1 * g11], [b0 * g00 + b1 * g01, b0 * g10 + b1 * g11]])
+    def _view_vector(self, rig, volume) -> np.ndarray:
+        """The frame's camera and search volume as one vector (kept while they stay the same)."""
+        key = self._view_key
+        if key is not None and (key[0] is rig or key[0] == rig) and (key[1] is volume or key[1] == volume):
+            return self._view
+        v = np.zeros(_NVF)
+        v[_V_FX], v[_V_FY], v[_V_CX0], v[_V_CY0] = rig.fx, rig.fy, rig.cx0, rig.cy0
+        v[_V_HALF_B], v[_V_FB], v[_V_DOFFS] = 0.5 * rig.baseline_m, rig.focal_baseline, rig.doffs
+        v[_V_W], v[_V_H] = rig.width, rig.height
+        v[_V_Z0], v[_V_Z1] = volume.z_m
+        if volume.x_m is not None:
+            v[_V_HAS_X], v[_V_X0], v[_V_X1] = 1.0, volume.x_m[0], volume.x_m[1]
+        if volume.y_m is not None:
+            v[_V_HAS_Y], v[_V_Y0], v[_V_Y1] = 1.0, volume.y_m[0], volume.y_m[1]
+        self._view_key, self._view = (rig, volume), v
+        return v
+
+    def _grow(self, tracks: int, groups: int, points: int) -> None:
+        """Room for ``tracks`` tracks, ``groups`` obstacles and ``points`` points a frame (the
+        arrays double when they grow; the tracks' rows are kept)."""
+        if tracks > self._tracks_cap:
+            c = max(tracks, 2 * self._tracks_cap)
+            hm = self.config.view_memory_hits
+            s = max(self._groups_cap, groups, 1)
+            new = dict(TX=np.zeros((c, 4)), TP=np.zeros((c, 4, 4)), TXp=np.zeros((c, 4)), TPp=np.zeros((c, 4, 4)),
+                       TF=np.zeros((c, _NTF)), TI=np.zeros((c, _NTI), np.int64),
+                       SP=np.zeros((c, hm, _VIEW_POINTS, 3)), SN=np.zeros((c, hm), np.int64),
+                       SF=np.zeros((c, hm, 2)), TS=np.zeros((c, s), np.int64), RF=np.zeros((c, _NRF)),
+                       t_of=np.zeros(c, np.int64))
+            for name, a in new.items():
+                old = getattr(self, "_" + name, None)
+                if old is not None and self._n and name in ("TX", "TP", "TF", "TI", "SP", "SN", "SF", "TS"):
+                    a[:self._n, :old.shape[1]] = old[:self._n]  # the tracks' state (the rest is scratch)
+                setattr(self, "_" + name, a)
+            self._tracks_cap = c
+        if groups > self._groups_cap:
+            k = max(groups, 2 * self._groups_cap)
+            self._MF, self._MI = np.zeros((k, _NMF)), np.zeros((k, _NMI), np.int64)
+            self._MG = np.zeros((k, k), np.int64)
+            self._src = np.zeros(k, np.int64)
+            self._m_of, self._absorbed = np.zeros(k, np.int64), np.zeros(k, np.bool_)
+            self._start, self._count = np.zeros(k, np.int64), np.zeros(k, np.int64)
+            self._stats = np.zeros((k + 1, _N_STATS))
+            if self._TS.shape[1] < k:
+                ts = np.zeros((self._tracks_cap, k), np.int64)
+                ts[:self._n, :self._TS.shape[1]] = self._TS[:self._n]
+                self._TS = ts
+            self._groups_cap = k
+        if self._pairs.shape[0] < self._tracks_cap * self._groups_cap:  # (track, measurement) pairs
+            self._pairs = np.zeros((self._tracks_cap * self._groups_cap, 3))
+            self._acc_i = np.zeros(max(self._tracks_cap, self._groups_cap), np.int64)
+            self._acc_j = np.zeros(max(self._tracks_cap, self._groups_cap), np.int64)
+        if points > self._points_cap:
+            p = max(points, 2 * self._points_cap)
+            # the grouped points, then room for a merged measurement's
+            self._p_g, self._uv_g, self._d_g = np.zeros((2 * p, 3)), np.zeros((2 * p, 2)), np.zeros(2 * p)
+            self._pf = np.zeros((2 * p, 3))
+            self._which, self._buf = np.zeros(p, np.int64), np.zeros(p)
+            self._points_cap = p
 
     def update(self, result: LocateResult, t_ns: int, T_world_rig: np.ndarray | None = None) -> list[Track]:
         """Take the next frame's obstacles; returns the reported tracks (confirmed and lost).
@@ -877,7 +1335,6 @@ class ObstacleTracker:
         list of Track
             Confirmed and lost tracks, nearest first.
         """
-        cfg = self.config
         if isinstance(t_ns, bool) or not isinstance(t_ns, (int, np.integer)):
             raise TypeError(f"t_ns must be an integer number of nanoseconds, got {t_ns!r}")
         t_ns = int(t_ns)
@@ -885,238 +1342,101 @@ class ObstacleTracker:
             raise ValueError(f"timestamps must not go back: {t_ns} after {self._last_t}")
         T = None
         if T_world_rig is not None:
-            T = np.asarray(T_world_rig, dtype=np.float64)
-            if T.shape != (4, 4) or not np.isfinite(T).all():
+            T = np.ascontiguousarray(T_world_rig, dtype=np.float64)
+            if T.shape != (4, 4):
                 raise ValueError(f"T_world_rig must be a finite (4, 4) matrix, got shape {T.shape}")
-        if self._frame is None:
-            self._frame = "world" if T is not None else "rig"
-        if self._frame == "world":
-            if T is None:
-                T = self._last_T
+        frame = self._frame or ("world" if T is not None else "rig")
+        given = T is not None  # checked for finiteness by the kernel, before it changes anything
+        if frame == "world" and T is None:
+            T = self._last_T
+        world = frame == "world"  # the filter runs in the world frame (T moves the rig into it)
+
+        # the frame's obstacles, in their order
+        ids = np.ascontiguousarray(result.obstacle, dtype=np.int64)
+        pts = np.ascontiguousarray(result.points, dtype=np.float64)
+        uv = np.ascontiguousarray(result.uv, dtype=np.float64)
+        disp = np.ascontiguousarray(result.disparity, dtype=np.float64)
+        group_of: dict = {}
+        for ob in result.obstacles:
+            group_of.setdefault(ob.id, len(group_of))
+        groups = np.array(list(group_of), dtype=np.int64)
+        k = groups.size
+        self._grow(self._n + k, k, ids.size)
+        n = _track_frame(ids, pts, uv, disp, groups, T if T is not None else _EYE4, given, world, t_ns, self._cf,
+                         self._view_vector(result.rig, result.volume), self._n, self._counters,
+                         self._TX, self._TP, self._TXp, self._TPp, self._TF, self._TI, self._SP, self._SN, self._SF,
+                         self._TS, self._p_g, self._uv_g, self._d_g, self._pf, self._which, self._buf, self._start,
+                         self._count, self._stats, self._MF, self._MI, self._MG, self._src, self._pairs, self._acc_i,
+                         self._acc_j, self._t_of, self._m_of, self._absorbed, self._RF)
+        if n < 0:
+            raise ValueError("T_world_rig must be a finite (4, 4) matrix, got non-finite values")
+        self._frame = frame
+        if world:
             self._last_T = T
-        T_f = T if self._frame == "world" else None  # transform into the filter's frame
-        # rig (x, z) -> the filter's (x, z)
-        G_f = None if T_f is None else (float(T_f[0, 0]), float(T_f[0, 2]), float(T_f[2, 0]), float(T_f[2, 2]))
-        T_out = T  # for world coordinates in the output (may exist in rig mode too)
         self._last_t = t_ns
         self.frames += 1
-
-        # measurements
-        meas: list[_Measurement] = []
-        ids = np.asarray(result.obstacle)
-        pts_all = np.asarray(result.points, dtype=np.float64)
-        uv_all = np.asarray(result.uv, dtype=np.float64)
-        d_all = np.asarray(result.disparity, dtype=np.float64)
-        width = int(result.rig.width)
-        z_far = float(result.volume.z_m[1])
-        edge = dict(width=width, z_far=z_far, margin_px=cfg.border_margin_px, margin_m=cfg.far_margin_m)
-        if result.obstacles:
-            # the finite points of each obstacle (in their order), their statistics and their
-            # place in the filter's frame, at once
-            group_of: dict = {}
-            for ob in result.obstacles:
-                group_of.setdefault(ob.id, len(group_of))
-            p_g, uv_g, d_g, pf_g, start, count, stats, geo = _measure_groups(
-                ids, pts_all, uv_all, d_all, np.array(list(group_of), dtype=np.int64),
-                _EYE4 if T_f is None else T_f, T_f is not None)
-            start_l, count_l = start.tolist(), count.tolist()
-            for ob in result.obstacles:
-                g = group_of[ob.id]
-                if count_l[g] < cfg.min_points:
-                    continue
-                a, b = start_l[g], start_l[g] + count_l[g]
-                meas.append(_measurement(p_g[a:b], uv_g[a:b], d_g[a:b], None if T_f is None else pf_g[a:b], stats[g],
-                                         None if T_f is None else geo[g], [ob.id], **edge))
-        self._edge = edge
-
-        # predict
-        q = cfg.accel_sigma_mps2 ** 2
-        for tr in self._tracks:
-            dt = (t_ns - tr.t_ns) * 1e-9
-            if dt <= 0:
-                dt = cfg.default_dt_s if tr.t_ns != t_ns else 0.0
-            tr.pred = tr.kf.predicted(dt, q)
-            tr.dt = dt
-
-        # associate, nearest first, confirmed tracks preferred
-        pairs = []
-        for i, tr in enumerate(self._tracks):
-            xp, Pp = tr.pred
-            s = math.sqrt(max(Pp[0, 0], Pp[1, 1]))
-            gate = min(max(cfg.gate_m, cfg.gate_sigma * s), max(cfg.gate_m, cfg.gate_max_m))
-            for j, m in enumerate(meas):
-                d = float(math.hypot(m.front_f[0] - xp[0], m.front_f[2] - xp[1]))
-                if d <= gate:
-                    pairs.append((d + (0.0 if tr.confirmed else 0.05), i, j))
-        pairs.sort()
-        t_of: dict[int, int] = {}
-        m_of: dict[int, int] = {}
-        for _, i, j in pairs:
-            if i in t_of or j in m_of:
-                continue
-            t_of[i] = j
-            m_of[j] = i
-        # fold fragments into the measurement their track took
-        absorbed: set[int] = set()
-        if cfg.merge_gap_m > 0 and t_of:
-            for j, m in enumerate(meas):
-                if j in m_of:
-                    continue
-                best = None
-                for i, jj in t_of.items():
-                    mm = meas[jj]
-                    tr = self._tracks[i]
-                    xp = tr.pred[0]
-                    # the track's predicted footprint, and the footprint of what it took
-                    g1 = _footprint_gap(m.foot_lo, m.foot_hi, mm.foot_lo, mm.foot_hi)
-                    g2 = _footprint_gap(m.foot_lo, m.foot_hi, xp[:2] + tr.foot_lo, xp[:2] + tr.foot_hi)
-                    g = min(g1, g2)
-                    if g <= cfg.merge_gap_m and (best is None or g < best[0]):
-                        best = (g, i)
-                if best is not None:
-                    absorbed.add(j)
-                    i = best[1]
-                    jj = t_of[i]
-                    mm = meas[jj]
-                    meas[jj] = _measure(np.vstack([mm.points, m.points]), T_f, mm.source_ids + m.source_ids,
-                                        np.vstack([mm.uv, m.uv]), np.concatenate([mm.disp, m.disp]),
-                                        **self._edge)
-
-        # update
-        survivors = []
-        for i, tr in enumerate(self._tracks):
-            xp, Pp = tr.pred
-            if i in t_of:
-                m = meas[t_of[i]]
-                if m.at_side and tr.edge is not None:
-                    m = _anchored(m, tr.edge, T_f)
-                elif not m.at_side:
-                    if tr.last.anchored and tr.last.cut in (-1, 1):
-                        # seen whole again after being placed by its edge: the filter followed
-                        # that edge's reference, which moves to the median now (no motion)
-                        ref = m.x_q[1] - tr.edge[1] if tr.last.cut == -1 else m.x_q[0] + tr.edge[0]
-                        dx = float(m.front_rig[0]) - ref
-                        if T_f is None:
-                            xp = xp + np.array([dx, 0.0, 0.0, 0.0])
-                        else:
-                            xp = xp + np.array([dx * T_f[0, 0], dx * T_f[2, 0], 0.0, 0.0])
-                    if m.points.shape[0] >= _EDGE_MIN_POINTS:
-                        tr.edge = (float(m.front_rig[0]) - m.x_q[0], m.x_q[1] - float(m.front_rig[0]))
-                Rm = self._meas_cov(m, G_f)
-                n = m.points.shape[0]
-                partial = n < _PARTIAL_SHARE * tr.n_typical
-                if partial:
-                    # a few of its usual points: a part of it (what is left of it at a border,
-                    # another face), which says little about where the whole of it is
-                    Rm = Rm * (tr.n_typical / n)
-                tr.n_typical += (_N_TYPICAL_RATE_PARTIAL if partial else _N_TYPICAL_RATE) * (n - tr.n_typical)
-                if m.at_side:
-                    # while a side border cuts it, what is seen of it changes as it slides (its
-                    # nearest point goes from one face to another): the step into this frame
-                    # gets the process noise of a less steady motion, so that the filter
-                    # neither trusts nor keeps long a velocity learnt from such measurements
-                    xp, Pp = tr.kf.predicted(tr.dt, q * cfg.cut_accel_factor ** 2)
-                if tr.confirmed:
-                    # what the colony finds of an obstacle can be another face of it (the side
-                    # of a box, deeper than its front, when the front slides out of the view):
-                    # a measurement far from the prediction is trusted less, the further the less
-                    nis = _kf_nis(xp, Pp, m.front_f[::2], Rm)
-                    if nis > _NIS_MAX:
-                        Rm = Rm * (nis / _NIS_MAX)
-                tr.kf.update(xp, Pp, m.front_f[::2], Rm)
-                strong_hit = self._strong(m, cfg)
-                tr.y = 0.7 * tr.y + 0.3 * float(m.front_f[1])
-                tr._store(m)
-                tr.hits += 1
-                tr.misses = 0
-                tr.last_ns = t_ns
-                tr.seen = True
-                tr.misses_in_view = 0
-                tr.in_view = True
-            else:
-                tr.kf.x, tr.kf.P = xp, Pp
-                strong_hit = False
-                tr.misses += 1
-                tr.seen = False
-                tr.in_view = self._predicted_in_view(tr, xp, T_f, result)
-                tr.misses_in_view += tr.in_view
-            tr.t_ns = t_ns
-            tr.age += 1
-            if not tr.confirmed and (tr.hits >= cfg.confirm_hits or strong_hit):
-                tr.confirmed = True
-                tr.id = self._next_id
-                self._next_id += 1
-            if tr.confirmed:
-                keep = tr.misses_in_view <= cfg.max_misses and tr.misses <= max(cfg.max_misses,
-                                                                                 cfg.max_misses_out_of_view)
-            else:
-                keep = tr.misses <= cfg.tentative_max_misses
-            if keep:
-                survivors.append(tr)
-        for j, m in enumerate(meas):
-            if j in m_of or j in absorbed:
-                continue
-            tr = _TrackState(self._next_uid, m, self._meas_cov(m, G_f), t_ns, cfg)
-            self._next_uid += 1
-            tr.seen = True
-            if cfg.confirm_hits <= 1 or self._strong(m, cfg):
-                tr.confirmed = True
-                tr.id = self._next_id
-                self._next_id += 1
-            survivors.append(tr)
-        self._tracks = survivors
-        self._all = [self._record(tr, T_f, T_out) for tr in self._tracks]
+        self._n = n
+        self._all = self._records(n, T, world)
         reported = [r for r in self._all if r.state != "tentative"]
         reported.sort(key=lambda r: (r.nearest_distance if math.isfinite(r.nearest_distance) else math.inf, r.id))
         return reported
 
-    def _predicted_in_view(self, tr: _TrackState, xp: np.ndarray, T_f, result: LocateResult) -> bool:
-        """Whether the points a track was seen at over its last hits, moved with its
-        prediction, would be in the stereo view now (so that not seeing it is a miss)."""
-        if tr.last.at_side:
-            # last seen cut by the side border, and now not at all: it slid out of the view
-            # (the points seen on a sliver at the border are no guide: the filter follows the
-            # sliver as it slides, and would predict them back into the view)
-            return False
-        parts = [pts + np.array([xp[0] - f[0], 0.0, xp[1] - f[1]]) for pts, f in tr.seen_at if pts.shape[0]]
-        if not parts:
-            return True
-        p = np.vstack(parts)
-        if T_f is not None:
-            R, r = T_f[:3, :3], T_f[:3, 3]
-            p = (p - r) @ R  # world -> the current rig frame
-        share = share_in_view(p, result.rig, result.volume, margin_px=self.config.border_margin_px)
-        return share >= self.config.in_view_share
-
-    def _record(self, tr: _TrackState, T_f, T_out) -> Track:
-        x = tr.kf.x
-        front_f = np.array([x[0], tr.y, x[1]])
-        cen_f = front_f + tr.centroid_offset
-        if T_f is not None:
-            R, r = T_f[:3, :3], T_f[:3, 3]
-            front_rig = R.T @ (front_f - r)
-            cen_rig = R.T @ (cen_f - r)
-            front_w, cen_w = front_f, cen_f
-        else:
-            front_rig, cen_rig = front_f, cen_f
-            if T_out is not None:
-                R, r = T_out[:3, :3], T_out[:3, 3]
-                front_w, cen_w = R @ front_f + r, R @ cen_f + r
+    def _records(self, n: int, T, world: bool) -> list[Track]:
+        """The :class:`Track` of each of the ``n`` tracks (``T``: the frame's pose, if any); their
+        vectors are views of one array made for this frame."""
+        out = []
+        if not n:
+            return out
+        rec = self._RF[:n].copy()
+        ti, rf = self._TI[:n].tolist(), rec[:, _R_VSIG:].tolist()
+        frame = self._frame or "rig"
+        for i in range(n):
+            a, r, row = ti[i], rf[i], rec[i]
+            seen = bool(a[_I_SEEN])
+            front_rig, cen_rig = row[_R_FRONT:_R_FRONT + 3], row[_R_CEN:_R_CEN + 3]
+            if world:
+                front_w, cen_w = row[_R_FRONT_W:_R_FRONT_W + 3], row[_R_CEN_W:_R_CEN_W + 3]
+            elif T is not None:  # a pose in a stream tracked in the rig frame: world points in the output
+                R, t = T[:3, :3], T[:3, 3]
+                front_w, cen_w = R @ front_rig + t, R @ cen_rig + t
             else:
                 front_w = cen_w = None
-        state = "tentative" if not tr.confirmed else ("confirmed" if tr.seen else "lost")
-        P = tr.kf.P
-        m = tr.last
-        return Track(id=tr.id, state=state, nearest_distance=float(front_rig[2]),
-                     nearest_distance_measured=float(m.nearest) if tr.seen else None,
-                     front_rig=front_rig, front_world=front_w, centroid_rig=cen_rig, centroid_world=cen_w,
-                     velocity_world=np.array([x[2], 0.0, x[3]]),
-                     velocity_sigma=float(math.sqrt(max(0.0, 0.5 * (P[2, 2] + P[3, 3])))),
-                     frame=self._frame or "rig", bbox_min=m.bbox_min.copy(), bbox_max=m.bbox_max.copy(),
-                     n_points=int(m.points.shape[0]), age=tr.age, hits=tr.hits, misses=tr.misses,
-                     first_seen_ns=tr.first_ns, last_seen_ns=tr.last_ns,
-                     obstacles=tuple(map(int, m.source_ids)) if tr.seen else (), truncated=bool(m.truncated),
-                     in_view=bool(tr.seen or tr.in_view))
+            state = "tentative" if not a[_I_CONF] else ("confirmed" if seen else "lost")
+            out.append(Track(id=a[_I_ID], state=state, nearest_distance=float(row[_R_FRONT + 2]),
+                             nearest_distance_measured=r[_R_NEAR - _R_VSIG] if seen else None,
+                             front_rig=front_rig, front_world=front_w, centroid_rig=cen_rig, centroid_world=cen_w,
+                             velocity_world=row[_R_VEL:_R_VEL + 3], velocity_sigma=r[0], frame=frame,
+                             bbox_min=row[_R_LO:_R_LO + 3], bbox_max=row[_R_HI:_R_HI + 3],
+                             n_points=a[_I_N], age=a[_I_AGE], hits=a[_I_HITS], misses=a[_I_MISS],
+                             first_seen_ns=a[_I_FIRST], last_seen_ns=a[_I_LAST],
+                             obstacles=tuple(self._TS[i, :a[_I_NSRC]].tolist()) if seen else (),
+                             truncated=bool(a[_I_TRUNC]), in_view=bool(seen or a[_I_INV])))
+        return out
+        ti, tf, rf, tx = self._TI[:n].tolist(), self._TF[:n].tolist(), self._RF[:n].tolist(), self._TX[:n].tolist()
+        frame = self._frame or "rig"
+        for i in range(n):
+            a, f, r, x = ti[i], tf[i], rf[i], tx[i]
+            seen = bool(a[_I_SEEN])
+            front_rig, cen_rig = np.array(r[_R_FRONT:_R_FRONT + 3]), np.array(r[_R_CEN:_R_CEN + 3])
+            if world:
+                front_w, cen_w = np.array(r[_R_FRONT_W:_R_FRONT_W + 3]), np.array(r[_R_CEN_W:_R_CEN_W + 3])
+            elif T is not None:  # a pose in a stream tracked in the rig frame: world points in the output
+                R, t = T[:3, :3], T[:3, 3]
+                front_w, cen_w = R @ front_rig + t, R @ cen_rig + t
+            else:
+                front_w = cen_w = None
+            state = "tentative" if not a[_I_CONF] else ("confirmed" if seen else "lost")
+            out.append(Track(id=a[_I_ID], state=state, nearest_distance=r[_R_FRONT + 2],
+                             nearest_distance_measured=f[_F_NEAR] if seen else None,
+                             front_rig=front_rig, front_world=front_w, centroid_rig=cen_rig, centroid_world=cen_w,
+                             velocity_world=np.array([x[2], 0.0, x[3]]), velocity_sigma=r[_R_VSIG], frame=frame,
+                             bbox_min=np.array(f[_F_LO:_F_LO + 3]), bbox_max=np.array(f[_F_HI:_F_HI + 3]),
+                             n_points=a[_I_N], age=a[_I_AGE], hits=a[_I_HITS], misses=a[_I_MISS],
+                             first_seen_ns=a[_I_FIRST], last_seen_ns=a[_I_LAST],
+                             obstacles=tuple(self._TS[i, :a[_I_NSRC]].tolist()) if seen else (),
+                             truncated=bool(a[_I_TRUNC]), in_view=bool(seen or a[_I_INV])))
+        return out
+
 
 
 # ---------------------------------------------------------------------- scoring
