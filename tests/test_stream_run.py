@@ -288,6 +288,9 @@ def test_bench_stream_reports_medians():
     al = r["alone"]  # each method by itself, frame after frame
     assert al["stream_ms"] >= al["locate_ms"] > 0 and al["stereo_bm_ms"] > 0
     assert al["bm_over_locate"] == pytest.approx(al["stereo_bm_ms"] / al["locate_ms"])
+    # the tracker without the map (none here: no poses), frame by frame
+    assert r["locate_ms"] > 0 and r["tracked_ms"] > 0 and al["stream_ms"] >= al["tracked_ms"] >= al["locate_ms"]
+    assert r["bm_over_tracked"] == pytest.approx(r["stereo_bm_ms"] / r["tracked_ms"])
     json.dumps(r, allow_nan=False)
     with pytest.raises(ValueError, match="no steady-state frames"):
         bench_stream(frames, spec.rig, warmup=10)

@@ -509,8 +509,10 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     Returns
     -------
     dict
-        Medians (ms) of ``locate``, ``track_and_map``, ``stream`` (their sum, frame by frame) and
-        ``stereo_bm``, the ratio ``bm_over_stream`` and the sample counts; with ``truths``,
+        Medians (ms) of ``locate``, ``track_and_map``, ``stream`` (their sum, frame by frame),
+        ``tracked`` (``locate`` and the tracker without the map, frame by frame) and
+        ``stereo_bm``, the ratios ``bm_over_stream``, ``bm_over_locate``, ``bm_over_tracked`` and
+        the sample counts; with ``truths``,
         ``tracking`` (:meth:`TrackingScore.to_dict`). ``alone``: the same medians from one more
         pass of each method by itself, frame after frame (the stream with nothing between its
         frames, StereoBM likewise): each method's own steady state, where the interleaved
@@ -535,7 +537,7 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     if truths is not None and (not track or len(truths) != len(frames)):
         raise ValueError(f"truths: one per frame and track=True needed; got {len(truths)} for {len(frames)} frames")
     loc = Locator(rig, config or LocatorConfig())
-    t_loc, t_trk, t_bm, t_all, pts = [], [], [], [], []
+    t_loc, t_trk, t_bm, t_all, pts, t_tracked = [], [], [], [], [], []
     scored: list = []
     for rep in range(int(repeats)):
         loc.reset()
@@ -547,8 +549,10 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
                 a = time.perf_counter()
                 res = loc.update(left, right, t_ns, T_world_rig=T)
                 b = time.perf_counter()
+                b2 = b
                 if track:
                     tracks = trk.update(res, t_ns, T_world_rig=T)
+                    b2 = time.perf_counter()
                     if truths is not None and rep == 0:
                         scored.append((tracks, truths[k]))
                     if T is not None and rig.mount_height_m is not None:
@@ -556,7 +560,7 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
                             omap = LocalObstacleMap()
                         omap.update(res, T, t_ns)
                 c = time.perf_counter()
-                return b - a, c - b, len(res)
+                return b - a, c - b, len(res), b2 - b
 
             def bm_once():
                 a = time.perf_counter()
@@ -573,6 +577,7 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
                 t_loc.append(s[0])
                 t_trk.append(s[1])
                 t_all.append(s[0] + s[1])
+                t_tracked.append(s[0] + s[3])
                 t_bm.append(m)
                 pts.append(s[2])
             if progress is not None:
@@ -582,13 +587,14 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
     # each method alone, frame after frame: the stream, then StereoBM
     loc.reset()
     trk, omap = ObstacleTracker(), None
-    a_loc, a_all, a_bm = [], [], []
+    a_loc, a_all, a_bm, a_tracked = [], [], [], []
     for k, (left, right, t_ns, T) in enumerate(frames):
         a = time.perf_counter()
         res = loc.update(left, right, t_ns, T_world_rig=T)
-        b = time.perf_counter()
+        b = b2 = time.perf_counter()
         if track:
             trk.update(res, t_ns, T_world_rig=T)
+            b2 = time.perf_counter()
             if T is not None and rig.mount_height_m is not None:
                 omap = omap or LocalObstacleMap()
                 omap.update(res, T, t_ns)
@@ -596,6 +602,7 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
         if k >= warmup:
             a_loc.append(b - a)
             a_all.append(c - a)
+            a_tracked.append(b2 - a)
     for k, (left, right, _, _) in enumerate(frames):
         a = time.perf_counter()
         run_bm(left, right)
@@ -609,9 +616,12 @@ def bench_stream(frames, rig, *, config=None, warmup: int = 10, repeats: int = 1
            "locate_p90_ms": float(np.percentile(t_loc, 90)) * 1e3, "stream_p90_ms": float(np.percentile(t_all, 90)) * 1e3}
     out["bm_over_stream"] = out["stereo_bm_ms"] / out["stream_ms"] if out["stream_ms"] > 0 else None
     out["bm_over_locate"] = out["stereo_bm_ms"] / out["locate_ms"] if out["locate_ms"] > 0 else None
-    alone = {"locate_ms": med(a_loc), "stream_ms": med(a_all), "stereo_bm_ms": med(a_bm)}
+    out["tracked_ms"] = med(t_tracked)
+    out["bm_over_tracked"] = out["stereo_bm_ms"] / out["tracked_ms"] if out["tracked_ms"] > 0 else None
+    alone = {"locate_ms": med(a_loc), "stream_ms": med(a_all), "stereo_bm_ms": med(a_bm), "tracked_ms": med(a_tracked)}
     alone["bm_over_locate"] = alone["stereo_bm_ms"] / alone["locate_ms"] if alone["locate_ms"] > 0 else None
     alone["bm_over_stream"] = alone["stereo_bm_ms"] / alone["stream_ms"] if alone["stream_ms"] > 0 else None
+    alone["bm_over_tracked"] = alone["stereo_bm_ms"] / alone["tracked_ms"] if alone["tracked_ms"] > 0 else None
     out["alone"] = alone
     out["target_ratio"] = 30.0
     out["meets_target"] = bool(out["bm_over_stream"] is not None and out["bm_over_stream"] >= 30.0)
@@ -720,12 +730,14 @@ def _bench_one_sequence(sequence: str, *, frames, size, warmup, repeats, config,
     print("|---|---:|---:|---:|", file=out_fh)
     print(f"| stream: Locator.update | {r['locate_ms']:.2f} | {r['locate_p90_ms']:.2f} | {r['bm_over_locate']:.1f} |",
           file=out_fh)
+    print(f"| stream: update + tracker | {r['tracked_ms']:.2f} | | {r['bm_over_tracked']:.1f} |", file=out_fh)
     print(f"| stream: update + tracker + map | {r['stream_ms']:.2f} | {r['stream_p90_ms']:.2f} | "
           f"{r['bm_over_stream']:.1f} |", file=out_fh)
     print(f"| StereoBM (256 disparities, 15x15) | {r['stereo_bm_ms']:.2f} | | 1.0 |", file=out_fh)
     al = r["alone"]
     print(f"| each alone, frame after frame: Locator.update | {al['locate_ms']:.2f} | | "
           f"{al['bm_over_locate']:.1f} |", file=out_fh)
+    print(f"| each alone: update + tracker | {al['tracked_ms']:.2f} | | {al['bm_over_tracked']:.1f} |", file=out_fh)
     print(f"| each alone: update + tracker + map | {al['stream_ms']:.2f} | | {al['bm_over_stream']:.1f} |",
           file=out_fh)
     print(f"| each alone: StereoBM | {al['stereo_bm_ms']:.2f} | | 1.0 |", file=out_fh)
