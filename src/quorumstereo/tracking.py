@@ -1412,31 +1412,6 @@ class ObstacleTracker:
                              obstacles=tuple(self._TS[i, :a[_I_NSRC]].tolist()) if seen else (),
                              truncated=bool(a[_I_TRUNC]), in_view=bool(seen or a[_I_INV])))
         return out
-        ti, tf, rf, tx = self._TI[:n].tolist(), self._TF[:n].tolist(), self._RF[:n].tolist(), self._TX[:n].tolist()
-        frame = self._frame or "rig"
-        for i in range(n):
-            a, f, r, x = ti[i], tf[i], rf[i], tx[i]
-            seen = bool(a[_I_SEEN])
-            front_rig, cen_rig = np.array(r[_R_FRONT:_R_FRONT + 3]), np.array(r[_R_CEN:_R_CEN + 3])
-            if world:
-                front_w, cen_w = np.array(r[_R_FRONT_W:_R_FRONT_W + 3]), np.array(r[_R_CEN_W:_R_CEN_W + 3])
-            elif T is not None:  # a pose in a stream tracked in the rig frame: world points in the output
-                R, t = T[:3, :3], T[:3, 3]
-                front_w, cen_w = R @ front_rig + t, R @ cen_rig + t
-            else:
-                front_w = cen_w = None
-            state = "tentative" if not a[_I_CONF] else ("confirmed" if seen else "lost")
-            out.append(Track(id=a[_I_ID], state=state, nearest_distance=r[_R_FRONT + 2],
-                             nearest_distance_measured=f[_F_NEAR] if seen else None,
-                             front_rig=front_rig, front_world=front_w, centroid_rig=cen_rig, centroid_world=cen_w,
-                             velocity_world=np.array([x[2], 0.0, x[3]]), velocity_sigma=r[_R_VSIG], frame=frame,
-                             bbox_min=np.array(f[_F_LO:_F_LO + 3]), bbox_max=np.array(f[_F_HI:_F_HI + 3]),
-                             n_points=a[_I_N], age=a[_I_AGE], hits=a[_I_HITS], misses=a[_I_MISS],
-                             first_seen_ns=a[_I_FIRST], last_seen_ns=a[_I_LAST],
-                             obstacles=tuple(self._TS[i, :a[_I_NSRC]].tolist()) if seen else (),
-                             truncated=bool(a[_I_TRUNC]), in_view=bool(seen or a[_I_INV])))
-        return out
-
 
 
 # ---------------------------------------------------------------------- scoring
