@@ -646,8 +646,16 @@ def _kf_nis(x, P, z, R):
 #   TF (C, _NTF) float64 and TI (C, _NTI) int64, the columns below;
 #   SP (C, view_memory_hits, _VIEW_POINTS, 3), SN (C, view_memory_hits), SF (C, view_memory_hits, 2):
 #   where it was seen over its last hits (at most _VIEW_POINTS points each, the filter's
-#   frame) and the filter's position then, oldest first from slot TI[_SHEAD] on;
+#   frame) and the filter's position then, oldest first from slot TI[_I_SHEAD] on;
 #   TS (C, S) the obstacle ids of its last measurement.
+# TF: the front point's filtered height; the running mean of its point counts; the offsets of its
+# 10th and 90th x percentiles from its median (its edges, for a cut measurement); the centroid's
+# offset from the front point (3); the footprint's corners from it (2 + 2); the last
+# measurement's nearest distance and bounds (3 + 3); the time step of this frame's prediction.
+# TI: uid, id (-1 tentative), time of its state, hits, consecutive misses, misses predicted in
+# view, in view, age, first and last seen (ns), confirmed, seen this frame; the last
+# measurement's cut (-1, 0, 1, 2), anchoring, truncation and points; the memory's first slot and
+# count; how many obstacle ids in TS.
 (_F_Y, _F_NTYP, _F_EDGE0, _F_EDGE1, _F_COFF, _F_FLO, _F_FHI, _F_NEAR, _F_LO, _F_HI, _F_DT) = (
     0, 1, 2, 3, 4, 7, 9, 11, 12, 15, 18)
 _NTF = 19
@@ -669,7 +677,7 @@ _NCF = 19
 (_V_FX, _V_FY, _V_CX0, _V_CY0, _V_HALF_B, _V_FB, _V_DOFFS, _V_W, _V_H, _V_Z0, _V_Z1, _V_HAS_X, _V_X0, _V_X1,
  _V_HAS_Y, _V_Y0, _V_Y1) = range(17)
 _NVF = 17
-# the tracks' records (see ObstacleTracker._record)
+# the tracks' records, written by _track_frame (see ObstacleTracker._records)
 _R_FRONT, _R_FRONT_W, _R_CEN, _R_CEN_W, _R_VEL, _R_LO, _R_HI, _R_VSIG, _R_NEAR = 0, 3, 6, 9, 12, 15, 18, 21, 22
 _NRF = 23
 
