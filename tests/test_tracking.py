@@ -478,9 +478,8 @@ def kernel_cases(rng):
 
 
 def _one_group_stats(p, uv, disp):
-    from quorumstereo.tracking import _measure_groups
-    n = p.shape[0]
-    return _measure_groups(np.zeros(n, np.int64), p, uv, disp, np.zeros(1, np.int64), np.eye(4), False)[6][0]
+    from quorumstereo.tracking import _measure
+    return _measure(p, None, uv, disp)["stats"]
 
 
 def test_stats_kernel_matches_numpy_exactly():
@@ -497,7 +496,8 @@ def test_stats_kernel_matches_numpy_exactly():
         m = _measure(p)  # without pixels: no border cuts it
         np.testing.assert_array_equal(np.concatenate([m["front_rig"], m["centroid_rig"], m["bbox_min"],
                                                       m["bbox_max"], m["x_q"]]), want[:14])
-        assert m["cut"] == 0 and m["points_f"] is p and not m["truncated"]
+        assert m["cut"] == 0 and not m["truncated"]
+        np.testing.assert_array_equal(m["points_f"], p)  # the rig frame is the filter's
         np.testing.assert_array_equal(m["front_f"], m["front_rig"])  # the rig frame is the filter's
         np.testing.assert_array_equal(m["foot_lo"], want[[6, 8]])
         np.testing.assert_array_equal(m["foot_hi"], want[[9, 11]])

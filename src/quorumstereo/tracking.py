@@ -490,58 +490,33 @@ def _to_frame(T, x, y, z, out):
         out[i] = (T[i, 0] * x + T[i, 1] * y + T[i, 2] * z) + T[i, 3]
 
 
-@njit(cache=True, nogil=True)
-def _measure_groups(ids, points, uv, disp, group_ids, T, has_T):
-    """Each group's points (:func:`_group_stats`) and, with a pose (``has_T``), where they are in
-    the filter's frame: ``(points, uv, disp, points_f, start, count, stats, geo)``, allocated
-    here. ``points_f`` rows follow ``points``; ``geo[g]``: the front point and the centroid in
-    the filter's frame (3 each) and the footprint's least and largest ``(x, z)`` (2 each,
-    :func:`_geo_into`). Without a pose ``points_f`` and ``geo`` are left empty."""
-    n = ids.shape[0]
-    k = group_ids.shape[0]
-    p_g = np.empty((n, 3))
-    uv_g = np.empty((n, 2))
-    d_g = np.empty(n)
-    start = np.empty(k, np.int64)
-    count = np.empty(k, np.int64)
-    stats = np.empty((k, _N_STATS))
-    _group_stats(ids, points, uv, disp, group_ids, np.empty(n, np.int64), p_g, uv_g, d_g, start, count, np.empty(n),
-                 stats)
-    pf = np.empty((n if has_T else 0, 3))
-    geo = np.empty((k if has_T else 0, 10))
-    if has_T:
-        for g in range(k):
-            if count[g] == 0:
-                continue
-            _geo_into(T, stats[g], geo[g])
-            for j in range(start[g], start[g] + count[g]):
-                _to_frame(T, p_g[j, 0], p_g[j, 1], p_g[j, 2], pf[j])
-    return p_g, uv_g, d_g, pf, start, count, stats, geo
-
-
 _EYE4 = np.eye(4)
 
 
 def _measure(points: np.ndarray, T: np.ndarray | None = None, uv=None, disp=None, *, width: float = 0.0,
              z_far: float = math.inf, margin_px: float = 0.0, margin_m: float = 0.0) -> dict:
-    """The tracker's measurement (:func:`_meas_into`) of one obstacle's finite points
-    ``(n >= 1, 3)``, rig frame, seen from pose ``T`` (the filter's frame; ``None``: the rig's),
-    as a dict of its fields; ``uv`` and ``disp`` its pixels (without them no border cuts it)."""
+    """The tracker's measurement (:func:`_measurements`) of one obstacle's points ``(n, 3)``,
+    rig frame, with at least one finite, seen from pose ``T`` (the filter's frame; ``None``: the
+    rig's), as a dict of its fields and ``stats`` (:func:`_stats_into`); ``uv`` and ``disp`` are
+    its pixels (without them no border cuts it)."""
     points = np.ascontiguousarray(points, dtype=np.float64)
     n = points.shape[0]
     with_px = uv is not None and disp is not None
     uv_a = np.ascontiguousarray(uv, dtype=np.float64) if with_px else np.zeros((n, 2))
     d_a = np.ascontiguousarray(disp, dtype=np.float64) if with_px else np.zeros(n)
-    _, _, _, pf, _, _, stats, _ = _measure_groups(np.zeros(n, np.int64), points, uv_a, d_a, np.zeros(1, np.int64),
-                                                  _EYE4 if T is None else T, T is not None)
-    mf, mi = np.empty(_NMF), np.zeros(_NMI, np.int64)
-    _meas_into(stats[0], _EYE4 if T is None else np.ascontiguousarray(T, dtype=np.float64), T is not None, with_px,
-               float(width), float(z_far), float(margin_px), float(margin_m), mf, mi, np.empty(10))
+    pf, stats = np.empty((n, 3)), np.empty((1, _N_STATS))
+    mf, mi = np.empty((1, _NMF)), np.zeros((1, _NMI), np.int64)
+    _measurements(np.zeros(n, np.int64), points, uv_a, d_a, np.zeros(1, np.int64),
+                  _EYE4 if T is None else np.ascontiguousarray(T, dtype=np.float64), T is not None, with_px,
+                  float(width), float(z_far), float(margin_px), float(margin_m), 1.0, np.empty((n, 3)),
+                  np.empty((n, 2)), np.empty(n), pf, np.empty(n, np.int64), np.empty(n), np.empty(1, np.int64),
+                  np.empty(1, np.int64), stats, mf, mi, np.empty((1, 1), np.int64))
+    mf, mi = mf[0], mi[0]
     return {"front_rig": mf[_M_FRONT:_M_FRONT + 3], "centroid_rig": mf[_M_CEN:_M_CEN + 3],
             "bbox_min": mf[_M_LO:_M_LO + 3], "bbox_max": mf[_M_HI:_M_HI + 3], "nearest": float(mf[_M_NEAR]),
             "front_f": mf[_M_FF:_M_FF + 3], "centroid_f": mf[_M_CF:_M_CF + 3], "foot_lo": mf[_M_FLO:_M_FLO + 2],
             "foot_hi": mf[_M_FHI:_M_FHI + 2], "x_q": tuple(mf[_M_XQ:_M_XQ + 2].tolist()), "cut": int(mi[_M_CUT]),
-            "truncated": bool(mi[_M_TRUNC]), "points_f": pf if T is not None else points}
+            "truncated": bool(mi[_M_TRUNC]), "points_f": pf[:int(mi[_M_N])], "stats": stats[0]}
 
 
 def share_in_view(points_in_rig: np.ndarray, rig, volume=None, *, margin_px: float = 0.0) -> float:
@@ -739,6 +714,35 @@ def _meas_into(st, T, has_T, with_px, width, z_far, margin_px, margin_m, mf, mi,
 
 
 @njit(cache=True, nogil=True)
+def _measurements(ids, points, uv, disp, group_ids, T, has_T, with_px, width, z_far, margin_px, margin_m, min_points,
+                  p_g, uv_g, d_g, pf, which, buf, start, count, stats, MF, MI, MG):
+    """The measurements of a frame's obstacles (``group_ids``, in order) with ``min_points``
+    finite points or more, into ``MF``, ``MI`` and ``MG`` (one group each); returns how many.
+    Each group's points go to ``p_g``, ``uv_g``, ``d_g`` (:func:`_group_stats`, statistics in
+    ``stats``) and, in the filter's frame (moved by ``T`` when ``has_T``), to ``pf``."""
+    k = group_ids.shape[0]
+    geo = np.empty(10)
+    _group_stats(ids, points, uv, disp, group_ids, which, p_g, uv_g, d_g, start, count, buf, stats)
+    for g in range(k):
+        for r in range(start[g], start[g] + count[g]):
+            if has_T:
+                _to_frame(T, p_g[r, 0], p_g[r, 1], p_g[r, 2], pf[r])
+            else:
+                for c in range(3):
+                    pf[r, c] = p_g[r, c]
+    nm = 0
+    for g in range(k):
+        if count[g] < min_points:
+            continue
+        _meas_into(stats[g], T, has_T, with_px, width, z_far, margin_px, margin_m, MF[nm], MI[nm], geo)
+        MI[nm, _M_N] = count[g]
+        MG[nm, 0] = g
+        MI[nm, _M_NG] = 1
+        nm += 1
+    return nm
+
+
+@njit(cache=True, nogil=True)
 def _meas_cov(mf, mi, T, has_T, cf, R):
     """Measurement noise ``R`` (2, 2) of a measurement's front point ``(x, z)``, in the filter's
     frame (``T`` rotates the rig's ground plane into it when ``has_T``)."""
@@ -921,25 +925,9 @@ def _track_frame(ids, points, uv, disp, group_ids, T, has_pose, has_T, t_ns, cf,
     z2 = np.empty(2)
     # measurements: each obstacle's finite points, their statistics and their place in the
     # filter's frame
-    _group_stats(ids, points, uv, disp, group_ids, which, p_g, uv_g, d_g, start, count, buf, stats)
-    if has_T:
-        for g in range(k):
-            for r in range(start[g], start[g] + count[g]):
-                _to_frame(T, p_g[r, 0], p_g[r, 1], p_g[r, 2], pf[r])
-    else:
-        for g in range(k):
-            for r in range(start[g], start[g] + count[g]):
-                for c in range(3):
-                    pf[r, c] = p_g[r, c]
-    nm = 0
-    for g in range(k):
-        if count[g] < cf[_C_MIN_POINTS]:
-            continue
-        _meas_into(stats[g], T, has_T, True, width, z_far, cf[_C_MARGIN_PX], cf[_C_MARGIN_M], MF[nm], MI[nm], geo)
-        MI[nm, _M_N] = count[g]
-        MG[nm, 0] = g
-        MI[nm, _M_NG] = 1
-        nm += 1
+    nm = _measurements(ids, points, uv, disp, group_ids, T, has_T, True, width, z_far, cf[_C_MARGIN_PX],
+                       cf[_C_MARGIN_M], cf[_C_MIN_POINTS], p_g, uv_g, d_g, pf, which, buf, start, count, stats, MF,
+                       MI, MG)
     # predict
     q = cf[_C_Q]
     for i in range(n):
