@@ -76,6 +76,35 @@ def test_gathered_points_match_the_numpy_triangulation():
     np.testing.assert_array_equal(res.points, pts)
 
 
+@pytest.mark.parametrize("mount", [0.5, None])
+def test_gathered_and_grouped_in_one_call_as_in_two(mount):
+    """gather_obstacles (the locator's one compiled call) gives what gather_reported and
+    then group_obstacles give, exactly; each result has arrays of its own."""
+    import quorumstereo as qs
+    from quorumstereo.colony import gather_obstacles, gather_reported
+    from quorumstereo.sequences import make_sequence
+
+    rig = qs.StereoRig.seed()
+    loc = qs.Locator(rig)
+    kw = dict(mount_height_m=mount, floor_tolerance_m=0.06, link_radius_m=0.25, min_points=3)
+    kept = []
+    for pair, truth in make_sequence("crossing", rig=rig, frames=4, seed=3).frames():
+        loc.update(pair.left, pair.right, truth.t_ns)
+        uv, disp, fit, pts, climb = gather_reported(loc._buffers, rig.width, loc._params)
+        ids, obs, on_floor = group_obstacles(pts, uv, fit, **kw)
+        got = gather_obstacles(loc._buffers, rig.width, loc._params, **kw)
+        for a, b in zip(got[:6] + got[7:], (uv, disp, fit, pts, climb, ids, on_floor)):
+            assert a.dtype == b.dtype and a.flags.c_contiguous
+            np.testing.assert_array_equal(a, b)
+        assert [o.to_dict() for o in got[6]] == [o.to_dict() for o in obs]
+        kept.append((got, [o.to_dict() for o in obs]))
+    assert max(len(want) for _, want in kept) >= 1
+    for got, want in kept:  # later frames left the earlier ones alone
+        assert [o.to_dict() for o in got[6]] == want
+    with pytest.raises(ValueError, match="min_points"):
+        gather_obstacles(loc._buffers, rig.width, loc._params, **{**kw, "min_points": 0})
+
+
 def _components_brute_force(pts, keep, link_m, ref_m):
     """The obvious version: every pair, then a flood fill; labels are each component's least index."""
     n = len(pts)

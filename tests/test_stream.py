@@ -127,6 +127,28 @@ def test_stream_is_reproducible(rig, approach):
         np.testing.assert_array_equal(a, b)
 
 
+def test_the_colony_compiled_for_the_stream_runs_as_numbas_dispatch(rig, approach):
+    """The locator calls the colony compiled for its arguments' types (colony_kernel) without
+    numba's dispatch: the same frames as through the dispatch, colour and grey frames mixed,
+    and with locate between them."""
+    import cv2
+
+    class Dispatched(qs.Locator):
+        _colony_kernel = property(lambda self: None, lambda self, value: None)
+
+    frames = [(p.left, p.right) if k % 3 else (cv2.cvtColor(p.left, cv2.COLOR_BGR2GRAY),
+                                               cv2.cvtColor(p.right, cv2.COLOR_BGR2GRAY))
+              for k, p in enumerate(approach)]
+    a, b = qs.Locator(rig, qs.LocatorConfig(seed=2)), Dispatched(rig, qs.LocatorConfig(seed=2))
+    for k, (left, right) in enumerate(frames):
+        ra, rb = a.update(left, right, T_world_rig=_pose(0.05 * k)), b.update(left, right, T_world_rig=_pose(0.05 * k))
+        np.testing.assert_array_equal(ra.points, rb.points)
+        np.testing.assert_array_equal(ra.fitness, rb.fitness)
+        if k == 2:
+            np.testing.assert_array_equal(a.locate(left, right).points, b.locate(left, right).points)
+    assert a._colony_kernel is not None and b._colony_kernel is None
+
+
 def test_immigrants_do_not_retrace_the_last_frame(rig, approach):
     """Each frame draws fresh random numbers: no two reported points share a pixel."""
     loc = qs.Locator(rig)

@@ -48,7 +48,7 @@ def _run(mode):
 def test_stream_kernels_are_ready_before_the_first_frame():
     warm = _run("on")
     assert warm["late"] == []
-    for k in ("_colony", "_carry_over", "_gather"):
+    for k in ("_colony", "_carry_over", "_gather_group"):
         assert warm["before"][f"quorumstereo.colony.{k}"] >= 1, k
     assert warm["before"]["quorumstereo.tracking._track_frame"] >= 1
     for k in ("_finite_rows", "_add_points", "_apply_misses"):

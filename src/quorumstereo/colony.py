@@ -46,6 +46,7 @@ from numba import njit
 
 from .kernels import (LOWEST, _best_peak, _best_two_peaks, _plane_score, _ray_scores, _slant_score, _sobel_gradient,
                       _sobel_texture, _subpixel)
+from .obstacles import _group_points, obstacles_from_rows
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -2031,6 +2032,13 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0,
     EngineParams costs a call several microseconds) and how far a carried-over bacterium's
     disparity moved since the last frame (0 for others); returns their number."""
     n = _reported(bu, bv, bfit, bstate, width, idx)
+    _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb)
+    return n
+
+
+@njit(cache=True, nogil=True)
+def _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb):
+    """The first ``n`` rows of :func:`_gather`'s arrays, for the bacteria ``idx[:n]``."""
     for k in range(n):
         i = idx[k]
         u, v, d = bu[i], bv[i], bd[i]
@@ -2040,7 +2048,23 @@ def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0,
         fit[k] = min(max(bfit[i], 0.0), 1.0)
         pts[k, 0], pts[k, 1], pts[k, 2] = _xyz_cam(u, v, d, fxb, doffs, fx, fy, cx0, cy0)
         climb[k] = work[i, 11]
-    return n
+
+
+@njit(cache=True, nogil=True)
+def _gather_group(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, has_floor, floor_below_y,
+                  link_m, ref_depth_m, min_points):
+    """:func:`_gather` into arrays of their size, then
+    :func:`quorumstereo.obstacles._group_points` on them."""
+    idx = np.empty(bu.shape[0], np.int64)
+    n = _reported(bu, bv, bfit, bstate, width, idx)
+    uv = np.empty((n, 2))
+    disp = np.empty(n)
+    fit = np.empty(n)
+    pts = np.empty((n, 3))
+    climb = np.empty(n)
+    _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb)
+    ids, on_floor, rows = _group_points(pts, uv, fit, has_floor, floor_below_y, link_m, ref_depth_m, min_points)
+    return uv, disp, fit, pts, climb, ids, on_floor, rows
 
 
 @njit(cache=True, nogil=True)
@@ -2173,6 +2197,26 @@ def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
     return uv[:n], disp[:n], fit[:n], pts[:n], climb[:n]
 
 
+def gather_obstacles(buffers: "EngineBuffers", width: int, params: EngineParams, *, mount_height_m: float | None,
+                     floor_tolerance_m: float, link_radius_m: float, link_reference_depth_m: float = 1.5,
+                     min_points: int):
+    """:func:`gather_reported`, then :func:`quorumstereo.obstacles.group_obstacles` on its
+    points, in one compiled call (each call costs tens of microseconds on the cold caches a
+    stream's frame starts with): ``(uv, disparity, fitness, points_in_rig, climb,
+    obstacle_id, obstacles, on_floor)``."""
+    if min_points < 1:
+        raise ValueError(f"min_points must be >= 1, got {min_points}")
+    if link_radius_m <= 0:
+        raise ValueError(f"link_radius_m must be positive, got {link_radius_m}")
+    has_floor = mount_height_m is not None
+    uv, disp, fit, pts, climb, ids, on_floor, rows = _gather_group(
+        buffers.bu, buffers.bv, buffers.bd, buffers.bfit, buffers.bstate, buffers.work, int(width), params.fxb,
+        params.doffs, params.fx, params.fy, params.cx0, params.cy0, has_floor,
+        -float(mount_height_m) + floor_tolerance_m if has_floor else 0.0, float(link_radius_m),
+        float(link_reference_depth_m), int(min_points))
+    return uv, disp, fit, pts, climb, ids, obstacles_from_rows(rows), on_floor
+
+
 def reported_indices(buffers: "EngineBuffers", width: int) -> np.ndarray:
     """Indices of the reported bacteria of the last run, one per pixel (the fittest)."""
     out = np.empty(buffers.agents, np.int64)
@@ -2236,24 +2280,48 @@ def stats_dict(stats: np.ndarray) -> dict:
 _NO_SEEDS = np.zeros((0, 3))
 
 
-def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds=None) -> None:
+def _colony_args(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds) -> tuple:
+    """The arguments of :func:`_colony` for :func:`run_colony`."""
+    if seeds is None:
+        seeds = _NO_SEEDS
+    else:
+        seeds = np.ascontiguousarray(seeds, dtype=np.float64)
+        seeds = seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
+    return (tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
+            buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
+            buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
+            buffers.cover_grid(pyr_left[0].shape, params))
+
+
+def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds=None, *,
+               kernel=None) -> None:
     """Run the bacterial colony on image pyramids.
 
     ``pyr_left[0]`` is the ``(H, W)`` uint8 grey image, ``pyr_left[1:]`` its coarser levels
     (see :func:`quorumstereo.preprocess.build_pyramid`); likewise on the right. ``seeds`` is
     an optional ``(K, 3)`` float64 array of ``(u, v, d)`` where bacteria carried over from the
     last frame start, or ``(K, 4)`` with the change of disparity ``d`` holds since the last
-    frame (:func:`carry_over_seeds`).
+    frame (:func:`carry_over_seeds`). ``kernel``: what :func:`colony_kernel` returned for
+    arguments of the same types (``None``: numba's dispatcher types them on every call).
     """
-    if seeds is None:
-        seeds = _NO_SEEDS
-    else:
-        seeds = np.ascontiguousarray(seeds, dtype=np.float64)
-        seeds = seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
-    _colony(tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
-            buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
-            buffers.cover_grid(pyr_left[0].shape, params))
+    (_colony if kernel is None else kernel)(*_colony_args(pyr_left, pyr_right, params, buffers, seeds))
+
+
+def colony_kernel(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds=None):
+    """The colony compiled for the types of these arguments (compiled, or loaded from numba's
+    cache, if need be), for :func:`run_colony`'s ``kernel``.
+
+    It skips numba's dispatch, which types every argument on every call: the 64 fields of
+    ``params`` cost about 50 us on the cold caches a stream's frame starts with, next to a
+    millisecond for the whole frame. Valid only for arguments of exactly these types (the
+    same ``params`` but for values of the same type, the same ``buffers``, pyramids of the
+    same number of levels): it converts without checking. Without numba (``NUMBA_DISABLE_JIT``)
+    the plain function.
+    """
+    if not hasattr(_colony, "compile"):
+        return _colony
+    args = _colony_args(pyr_left, pyr_right, params, buffers, seeds)
+    return _colony.compile(tuple(_colony.typeof_pyval(a) for a in args))
 
 
 def run_scan(left, right, params: EngineParams, buffers: EngineBuffers) -> None:

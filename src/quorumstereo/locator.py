@@ -11,11 +11,10 @@ import time
 
 import numpy as np
 
-from .colony import (EngineBuffers, EngineParams, carry_camera, carry_over_prepared, gather_reported, run_colony,
-                     run_scan, stats_dict)
+from .colony import (EngineBuffers, EngineParams, carry_camera, carry_over_prepared, colony_kernel, gather_obstacles,
+                     run_colony, run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
-from .obstacles import group_obstacles
 from .preprocess import checked_pair, grey_pyramid_pair, to_grey
 from .result import LocateResult, SearchVolume
 from .rig import StereoRig
@@ -177,6 +176,7 @@ class Locator:
         self._stream_src = self._stream_dv = None  # what the stream frames' parameters were made from
         self._stream_fields: list = []
         self._carry_cam: tuple | None = None  # the rig's numbers the carry-over kernel takes
+        self._colony_key = self._colony_kernel = None  # the colony compiled for our arguments' types
         self.reset()
 
     def _prepare(self, rig: StereoRig):
@@ -288,7 +288,16 @@ class Locator:
             if self._dv is None:  # vertical_offset_px="auto": measured on the first frame
                 run_colony(pl, pr, params, buf, seeds)
                 self._dv = estimate_vertical_offset(gl, gr, buf, params, max_offset_px=cfg.max_vertical_offset_px)
-            run_colony(pl, pr, params if params.dv == self._dv else params._replace(dv=self._dv), buf, seeds)
+            run_params = params if params.dv == self._dv else params._replace(dv=self._dv)
+            # the colony compiled for these arguments' types, kept while they keep them (the
+            # parameters they were made from, levels included, and our buffers; any image is
+            # C-contiguous uint8 by now, only an unaligned one would type differently)
+            key = (self._stream_src if frame_seed is not None else params, self._dv,
+                   bool(pl[0].flags.aligned and pr[0].flags.aligned))
+            if self._colony_key != key:
+                self._colony_key = key
+                self._colony_kernel = colony_kernel(pl, pr, run_params, buf, seeds) if key[2] else None
+            run_colony(pl, pr, run_params, buf, seeds, kernel=self._colony_kernel)
         else:
             gl = il if il.ndim == 2 else to_grey(il, name="left image")
             gr = ir if ir.ndim == 2 else to_grey(ir, name="right image")
@@ -299,11 +308,11 @@ class Locator:
             run_scan(gl, gr, params._replace(dv=self._dv), buf)
         t3 = time.perf_counter()
         # several bacteria may settle on the same pixel: the fittest of each is reported
-        uv, disp, fit, points, climb = gather_reported(buf, rig.width, params)
-        self._last_climb = climb if cfg.engine == "bacteria" else np.zeros(climb.size)
-        ids, obstacles, on_floor = group_obstacles(
-            points, uv, fit, mount_height_m=rig.mount_height_m, floor_tolerance_m=cfg.floor_tolerance_m,
+        # and grouped into obstacles, in the same compiled call
+        uv, disp, fit, points, climb, ids, obstacles, on_floor = gather_obstacles(
+            buf, rig.width, params, mount_height_m=rig.mount_height_m, floor_tolerance_m=cfg.floor_tolerance_m,
             link_radius_m=cfg.link_radius_m, min_points=cfg.min_obstacle_points)
+        self._last_climb = climb if cfg.engine == "bacteria" else np.zeros(climb.size)
         t4 = time.perf_counter()
         timing = {"preprocess": 1e3 * (t1 - t0), "search": 1e3 * (t3 - t1),
                   "obstacles": 1e3 * (t4 - t3), "total": 1e3 * (t4 - t0)}

@@ -316,22 +316,43 @@ def group_obstacles(points_in_rig: np.ndarray, uv: np.ndarray, confidence: np.nd
     if link_radius_m <= 0:
         raise ValueError(f"link_radius_m must be positive, got {link_radius_m}")
     pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
-    n = pts.shape[0]
     uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
     conf = np.ascontiguousarray(confidence, dtype=np.float64).reshape(-1)
+    has_floor = mount_height_m is not None
+    ids, on_floor, rows = _group_points(
+        pts, uv, conf, has_floor, -float(mount_height_m) + floor_tolerance_m if has_floor else 0.0,
+        float(link_radius_m), float(link_reference_depth_m), int(min_points))
+    return ids, obstacles_from_rows(rows), on_floor
+
+
+@njit(cache=True, nogil=True)
+def _group_points(pts, uv, conf, has_floor, floor_below_y, link_m, ref_depth_m, min_points):
+    """:func:`group_obstacles` on checked arrays: ``(ids, on_floor, rows)``, ``on_floor`` the
+    points below ``y = floor_below_y`` when ``has_floor`` (:func:`floor_mask`), ``rows`` one
+    ``(16,)`` row per obstacle in id order (:func:`obstacles_from_rows`)."""
+    n = pts.shape[0]
     ids = np.empty(n, np.int64)
-    parent = np.empty(n, np.int64)
-    label = np.empty(n, np.int64)
+    on_floor = np.zeros(n, np.bool_)
     st = np.empty((n, 16))
-    on_floor = floor_mask(pts, mount_height_m, tolerance_m=floor_tolerance_m)
-    ng = _group_all(pts, uv, conf, on_floor, float(link_radius_m), float(link_reference_depth_m),
-                    int(min_points), ids, parent, label, st) if n else 0
-    obstacles = []
+    if has_floor:
+        for i in range(n):
+            on_floor[i] = pts[i, 1] < floor_below_y
+    ng = 0
+    if n:
+        ng = _group_all(pts, uv, conf, on_floor, link_m, ref_depth_m, min_points, ids,
+                        np.empty(n, np.int64), np.empty(n, np.int64), st)
     for k in range(ng):
         c = st[k, 0]
-        obstacles.append(Obstacle(
-            id=k, nearest_distance=float(st[k, 1]), centroid=st[k, 2:5] / c,
-            bbox_min=st[k, 5:8].copy(), bbox_max=st[k, 8:11].copy(), n_points=int(c),
-            confidence=float(min(max(st[k, 11] / c, 0.0), 1.0)),
-            uv_min=st[k, 12:14].copy(), uv_max=st[k, 14:16].copy()))
-    return ids, obstacles, on_floor
+        for j in range(2, 5):
+            st[k, j] /= c  # the centroid
+        st[k, 11] = min(max(st[k, 11] / c, 0.0), 1.0)  # the mean confidence
+    return ids, on_floor, st[:ng]
+
+
+def obstacles_from_rows(rows: np.ndarray) -> list[Obstacle]:
+    """The obstacles of :func:`_group_points`'s ``(G, 16)`` rows: point count, nearest
+    distance, centroid, bounds (3D, then image), mean confidence; their arrays are views of
+    ``rows``."""
+    return [Obstacle(id=k, nearest_distance=float(r[1]), centroid=r[2:5], bbox_min=r[5:8], bbox_max=r[8:11],
+                     n_points=int(r[0]), confidence=float(r[11]), uv_min=r[12:14], uv_max=r[14:16])
+            for k, r in enumerate(rows)]
