@@ -158,6 +158,21 @@ def test_impossible_parameters(rig, box12, kwargs, match):
         qs.locate(box12.left, box12.right, rig, **kwargs)
 
 
+def test_the_colony_is_compiled_once_for_every_pyramid_depth(rig, box12):
+    """Pyramids are padded to MAX_LEVELS, the most levels a config allows, so that a rig with
+    another disparity range (or ``levels``) does not compile the colony again (about 100 s)."""
+    from quorumstereo.colony import MAX_LEVELS, _colony
+
+    LocatorConfig(levels=MAX_LEVELS)
+    with pytest.raises(ValueError, match="levels must be an integer in"):
+        LocatorConfig(levels=MAX_LEVELS + 1)
+    small = rig.scaled(400, 300)
+    left, right = (cv2.resize(im, (400, 300), interpolation=cv2.INTER_AREA) for im in (box12.left, box12.right))
+    counts = {lv: len(qs.locate(left, right, small, levels=lv, seed=0)) for lv in range(1, MAX_LEVELS + 1)}
+    assert min(counts.values()) >= 20, counts
+    assert len(getattr(_colony, "signatures", [None])) == 1
+
+
 def test_depth_range_outside_the_view_is_an_error(rig, box12):
     with pytest.raises(ValueError, match="holds no disparity"):
         qs.locate(box12.left, box12.right, rig, depth_range=(0.01, 0.02))

@@ -2280,6 +2280,14 @@ def stats_dict(stats: np.ndarray) -> dict:
 _NO_SEEDS = np.zeros((0, 3))
 
 
+#: Most pyramid levels above full resolution (:class:`~quorumstereo.config.LocatorConfig`'s
+#: ``levels``). The colony takes pyramids of this many levels and one, the missing ones made up
+#: by ``_NO_LEVEL`` (which it never reads: it reads no level above ``params.levels``), so that
+#: it is compiled once for every rig: numba compiles it in about 100 s per tuple length.
+MAX_LEVELS = 3
+_NO_LEVEL = np.zeros((1, 1), np.uint8)
+
+
 def _colony_args(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds) -> tuple:
     """The arguments of :func:`_colony` for :func:`run_colony`."""
     if seeds is None:
@@ -2287,7 +2295,8 @@ def _colony_args(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffe
     else:
         seeds = np.ascontiguousarray(seeds, dtype=np.float64)
         seeds = seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
-    return (tuple(pyr_left), tuple(pyr_right), params, seeds, buffers.bu, buffers.bv, buffers.bd,
+    pad = (_NO_LEVEL,) * (MAX_LEVELS + 1 - len(pyr_left))
+    return (tuple(pyr_left) + pad, tuple(pyr_right) + pad, params, seeds, buffers.bu, buffers.bv, buffers.bd,
             buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
             buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
             buffers.cover_grid(pyr_left[0].shape, params))

@@ -17,7 +17,9 @@ locator's carry-over of points to the next frame (first run at the first frame a
 points: late, in a stream that starts on a blank view). The planner warms its
 own kernels (:func:`quorumstereo.planner.warm_up`).
 
-The colony's kernels depend on the rig (the pyramid's depth), so :func:`warm_up_locator` runs a
+The colony itself is compiled once for every rig (its pyramids are padded to
+:data:`~quorumstereo.colony.MAX_LEVELS`), but a stream's first frames take paths that a single
+pair does not (the carry-over, the entry immigrants), so :func:`warm_up_locator` runs a
 throw-away :class:`~quorumstereo.Locator` of the stream's rig and config over two made-up
 colour frames; :class:`~quorumstereo.stream.StreamProcessor` (``quorumstereo run``) calls it
 when it is made. Without it a live run's first frame took about 40 s on a fresh install (0.2 s
