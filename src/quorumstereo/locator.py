@@ -292,11 +292,11 @@ class Locator:
             # the colony compiled for these arguments' types, kept while they keep them (the
             # parameters they were made from, levels included, and our buffers; any image is
             # C-contiguous uint8 by now, only an unaligned one would type differently)
-            key = (self._stream_src if frame_seed is not None else params, self._dv,
-                   bool(pl[0].flags.aligned and pr[0].flags.aligned))
+            aligned = bool(pl[0].flags.aligned and pr[0].flags.aligned)
+            key = (self._stream_src if frame_seed is not None else params, frame_seed is None, self._dv, aligned)
             if self._colony_key != key:
                 self._colony_key = key
-                self._colony_kernel = colony_kernel(pl, pr, run_params, buf, seeds) if key[2] else None
+                self._colony_kernel = colony_kernel(pl, pr, run_params, buf, seeds) if aligned else None
             run_colony(pl, pr, run_params, buf, seeds, kernel=self._colony_kernel)
         else:
             gl = il if il.ndim == 2 else to_grey(il, name="left image")
