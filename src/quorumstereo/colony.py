@@ -2281,9 +2281,9 @@ _NO_SEEDS = np.zeros((0, 3))
 
 
 #: Most pyramid levels above full resolution (:class:`~quorumstereo.config.LocatorConfig`'s
-#: ``levels``). The colony takes pyramids of this many levels and one, the missing ones made up
-#: by ``_NO_LEVEL`` (which it never reads: it reads no level above ``params.levels``), so that
-#: it is compiled once for every rig: numba compiles it in about 100 s per tuple length.
+#: ``levels``). :func:`run_colony` pads each pyramid to ``MAX_LEVELS + 1`` arrays with
+#: ``_NO_LEVEL``, which the colony never reads (it reads no level above ``params.levels``), so
+#: that it is compiled once for every rig: numba compiles it in about 100 s per tuple length.
 MAX_LEVELS = 3
 _NO_LEVEL = np.zeros((1, 1), np.uint8)
 
@@ -2323,9 +2323,9 @@ def colony_kernel(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuff
     It skips numba's dispatch, which types every argument on every call: the 64 fields of
     ``params`` cost about 50 us on the cold caches a stream's frame starts with, next to a
     millisecond for the whole frame. Valid only for arguments of exactly these types (the
-    same ``params`` but for values of the same type, the same ``buffers``, pyramids of the
-    same number of levels): it converts without checking. Without numba (``NUMBA_DISABLE_JIT``)
-    the plain function.
+    same ``params`` but for values of the same type, the same ``buffers``, aligned C-contiguous
+    uint8 pyramids): it converts without checking. Without numba (``NUMBA_DISABLE_JIT``) the
+    plain function.
     """
     if not hasattr(_colony, "compile"):
         return _colony
