@@ -60,14 +60,15 @@ def test_empty_and_bad_options():
 
 def test_gathered_points_match_the_numpy_triangulation():
     import quorumstereo as qs
-    from quorumstereo.colony import gather_reported, reported_indices
+    from quorumstereo.colony import gather_obstacles, reported_indices
     from quorumstereo.datasets import load_scene, shipped_scene_path
 
     scene = load_scene(shipped_scene_path())
     loc = qs.Locator(scene.rig)
     res = loc.locate(scene.left, scene.right)
     buf = loc._buffers
-    uv, disp, fit, pts, climb = gather_reported(buf, scene.rig.width, loc._params)
+    uv, disp, fit, pts, climb = gather_obstacles(buf, scene.rig.width, loc._params, mount_height_m=None,
+                                                 floor_tolerance_m=0.06, link_radius_m=0.25, min_points=3)[:5]
     sel = reported_indices(buf, scene.rig.width)
     np.testing.assert_array_equal(uv, np.stack([buf.bu[sel], buf.bv[sel]], axis=1))
     np.testing.assert_array_equal(disp, buf.bd[sel])
@@ -78,10 +79,10 @@ def test_gathered_points_match_the_numpy_triangulation():
 
 @pytest.mark.parametrize("mount", [0.5, None])
 def test_gathered_and_grouped_in_one_call_as_in_two(mount):
-    """gather_obstacles (the locator's one compiled call) gives what gather_reported and
-    then group_obstacles give, exactly; each result has arrays of its own."""
+    """gather_obstacles (the locator's one compiled call) gives the reported bacteria and what
+    group_obstacles gives on their points, exactly; each result has arrays of its own."""
     import quorumstereo as qs
-    from quorumstereo.colony import gather_obstacles, gather_reported
+    from quorumstereo.colony import gather_obstacles, reported_indices
     from quorumstereo.sequences import make_sequence
 
     rig = qs.StereoRig.seed()
@@ -90,10 +91,14 @@ def test_gathered_and_grouped_in_one_call_as_in_two(mount):
     kept = []
     for pair, truth in make_sequence("crossing", rig=rig, frames=4, seed=3).frames():
         loc.update(pair.left, pair.right, truth.t_ns)
-        uv, disp, fit, pts, climb = gather_reported(loc._buffers, rig.width, loc._params)
-        ids, obs, on_floor = group_obstacles(pts, uv, fit, **kw)
-        got = gather_obstacles(loc._buffers, rig.width, loc._params, **kw)
-        for a, b in zip(got[:6] + got[7:], (uv, disp, fit, pts, climb, ids, on_floor)):
+        buf = loc._buffers
+        got = gather_obstacles(buf, rig.width, loc._params, **kw)
+        sel = reported_indices(buf, rig.width)
+        uv, disp, fit = np.stack([buf.bu[sel], buf.bv[sel]], axis=1), buf.bd[sel], np.clip(buf.bfit[sel], 0.0, 1.0)
+        pts, climb = rig.triangulate(uv, disp), buf.work[sel, 11]
+        np.testing.assert_allclose(got[3], pts, rtol=1e-12, atol=1e-12)
+        ids, obs, on_floor = group_obstacles(got[3], uv, fit, **kw)
+        for a, b in zip(got[:3] + got[4:6] + got[7:], (uv, disp, fit, climb, ids, on_floor)):
             assert a.dtype == b.dtype and a.flags.c_contiguous
             np.testing.assert_array_equal(a, b)
         assert [o.to_dict() for o in got[6]] == [o.to_dict() for o in obs]

@@ -46,7 +46,7 @@ from numba import njit
 
 from .kernels import (LOWEST, _best_peak, _best_two_peaks, _plane_score, _ray_scores, _slant_score, _sobel_gradient,
                       _sobel_texture, _subpixel)
-from .obstacles import _group_points, obstacles_from_rows
+from .obstacles import _group_points, grouping_args, obstacles_from_rows
 
 __all__ = ["EngineParams", "run_colony", "run_scan", "STATE_REPORTED"]
 
@@ -2026,19 +2026,11 @@ def _reported(bu, bv, bfit, bstate, width, out):
 
 
 @njit(cache=True, nogil=True)
-def _gather(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, idx, uv, disp, fit, pts, climb):
-    """The reported bacteria (one per pixel) as arrays: pixel, disparity, confidence in [0, 1],
-    rig-frame point (:func:`_xyz_cam`, from the camera's ``fxb`` to ``cy0``: unboxing the whole
-    EngineParams costs a call several microseconds) and how far a carried-over bacterium's
-    disparity moved since the last frame (0 for others); returns their number."""
-    n = _reported(bu, bv, bfit, bstate, width, idx)
-    _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb)
-    return n
-
-
-@njit(cache=True, nogil=True)
 def _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb):
-    """The first ``n`` rows of :func:`_gather`'s arrays, for the bacteria ``idx[:n]``."""
+    """The reported bacteria ``idx[:n]`` as the first ``n`` rows of arrays: pixel, disparity,
+    confidence in [0, 1], rig-frame point (:func:`_xyz_cam`, from the camera's ``fxb`` to
+    ``cy0``) and how far a carried-over bacterium's disparity moved since the last frame (0 for
+    others)."""
     for k in range(n):
         i = idx[k]
         u, v, d = bu[i], bv[i], bd[i]
@@ -2053,8 +2045,8 @@ def _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0,
 @njit(cache=True, nogil=True)
 def _gather_group(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0, cy0, has_floor, floor_below_y,
                   link_m, ref_depth_m, min_points):
-    """:func:`_gather` into arrays of their size, then
-    :func:`quorumstereo.obstacles._group_points` on them."""
+    """The reported bacteria (one per pixel, :func:`_reported`) as arrays of their size
+    (:func:`_fill_reported`), then :func:`quorumstereo.obstacles._group_points` on them."""
     idx = np.empty(bu.shape[0], np.int64)
     n = _reported(bu, bv, bfit, bstate, width, idx)
     uv = np.empty((n, 2))
@@ -2183,37 +2175,17 @@ def carry_over_prepared(points_in_rig, fitness, obstacle, climb_px, camera: tupl
                        T_world_rig_prev if moved else _EYE4, moved, *camera, n_max)
 
 
-def gather_reported(buffers: "EngineBuffers", width: int, params: EngineParams):
-    """``(uv, disparity, fitness, points_in_rig, climb)`` of the reported bacteria of the last run."""
-    m = buffers.agents
-    idx = np.empty(m, np.int64)
-    uv = np.empty((m, 2))
-    disp = np.empty(m)
-    fit = np.empty(m)
-    pts = np.empty((m, 3))
-    climb = np.empty(m)
-    n = _gather(buffers.bu, buffers.bv, buffers.bd, buffers.bfit, buffers.bstate, buffers.work, int(width),
-                params.fxb, params.doffs, params.fx, params.fy, params.cx0, params.cy0, idx, uv, disp, fit, pts, climb)
-    return uv[:n], disp[:n], fit[:n], pts[:n], climb[:n]
-
-
 def gather_obstacles(buffers: "EngineBuffers", width: int, params: EngineParams, *, mount_height_m: float | None,
                      floor_tolerance_m: float, link_radius_m: float, link_reference_depth_m: float = 1.5,
                      min_points: int):
-    """:func:`gather_reported`, then :func:`quorumstereo.obstacles.group_obstacles` on its
-    points, in one compiled call (each call costs tens of microseconds on the cold caches a
-    stream's frame starts with): ``(uv, disparity, fitness, points_in_rig, climb,
-    obstacle_id, obstacles, on_floor)``."""
-    if min_points < 1:
-        raise ValueError(f"min_points must be >= 1, got {min_points}")
-    if link_radius_m <= 0:
-        raise ValueError(f"link_radius_m must be positive, got {link_radius_m}")
-    has_floor = mount_height_m is not None
+    """The reported bacteria of the last run (the fittest one per pixel), and
+    :func:`quorumstereo.obstacles.group_obstacles` on their points, in one compiled call (each
+    call costs tens of microseconds on the cold caches a stream's frame starts with):
+    ``(uv, disparity, fitness, points_in_rig, climb, obstacle_id, obstacles, on_floor)``."""
     uv, disp, fit, pts, climb, ids, on_floor, rows = _gather_group(
         buffers.bu, buffers.bv, buffers.bd, buffers.bfit, buffers.bstate, buffers.work, int(width), params.fxb,
-        params.doffs, params.fx, params.fy, params.cx0, params.cy0, has_floor,
-        -float(mount_height_m) + floor_tolerance_m if has_floor else 0.0, float(link_radius_m),
-        float(link_reference_depth_m), int(min_points))
+        params.doffs, params.fx, params.fy, params.cx0, params.cy0,
+        *grouping_args(mount_height_m, floor_tolerance_m, link_radius_m, link_reference_depth_m, min_points))
     return uv, disp, fit, pts, climb, ids, obstacles_from_rows(rows), on_floor
 
 

@@ -311,18 +311,25 @@ def group_obstacles(points_in_rig: np.ndarray, uv: np.ndarray, confidence: np.nd
     obstacles : list of Obstacle
     on_floor : (N,) bool ndarray
     """
+    args = grouping_args(mount_height_m, floor_tolerance_m, link_radius_m, link_reference_depth_m, min_points)
+    pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
+    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
+    conf = np.ascontiguousarray(confidence, dtype=np.float64).reshape(-1)
+    ids, on_floor, rows = _group_points(pts, uv, conf, *args)
+    return ids, obstacles_from_rows(rows), on_floor
+
+
+def grouping_args(mount_height_m: float | None, floor_tolerance_m: float, link_radius_m: float,
+                  link_reference_depth_m: float, min_points: int) -> tuple:
+    """:func:`group_obstacles`'s options, checked, as :func:`_group_points` takes them after the
+    points: ``(has_floor, floor_below_y, link_m, ref_depth_m, min_points)``."""
     if min_points < 1:
         raise ValueError(f"min_points must be >= 1, got {min_points}")
     if link_radius_m <= 0:
         raise ValueError(f"link_radius_m must be positive, got {link_radius_m}")
-    pts = np.ascontiguousarray(points_in_rig, dtype=np.float64).reshape(-1, 3)
-    uv = np.ascontiguousarray(uv, dtype=np.float64).reshape(-1, 2)
-    conf = np.ascontiguousarray(confidence, dtype=np.float64).reshape(-1)
     has_floor = mount_height_m is not None
-    ids, on_floor, rows = _group_points(
-        pts, uv, conf, has_floor, -float(mount_height_m) + floor_tolerance_m if has_floor else 0.0,
-        float(link_radius_m), float(link_reference_depth_m), int(min_points))
-    return ids, obstacles_from_rows(rows), on_floor
+    return (has_floor, -float(mount_height_m) + floor_tolerance_m if has_floor else 0.0, float(link_radius_m),
+            float(link_reference_depth_m), int(min_points))
 
 
 @njit(cache=True, nogil=True)
