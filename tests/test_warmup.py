@@ -51,12 +51,11 @@ def test_stream_kernels_are_ready_before_the_first_frame():
     for k in ("_colony", "_carry_over", "_gather_group"):
         assert warm["before"][f"quorumstereo.colony.{k}"] >= 1, k
     assert warm["before"]["quorumstereo.tracking._track_frame"] >= 1
-    for k in ("_finite_rows", "_add_points", "_apply_misses"):
-        assert warm["before"][f"quorumstereo.worldmap.{k}"] >= 1, k
+    assert warm["before"]["quorumstereo.worldmap._map_frame"] >= 1
     # without the warm-up the same stream readies them inside the loop
     cold = _run("off")
     assert {"quorumstereo.tracking._track_frame",
-            "quorumstereo.worldmap._add_points", "quorumstereo.colony._carry_over",
+            "quorumstereo.worldmap._map_frame", "quorumstereo.colony._carry_over",
             "quorumstereo.colony._colony"} <= set(cold["late"])
 
 

@@ -101,7 +101,8 @@ def points_to_world(points_in_rig: np.ndarray, T_world_rig: np.ndarray) -> np.nd
     T = np.asarray(T_world_rig, dtype=np.float64)
     if T.shape != (4, 4):
         raise ValueError(f"T_world_rig must be (4, 4), got {T.shape}")
-    return p @ T[:3, :3].T + T[:3, 3]
+    # x R[i, 0] + y R[i, 1] + z R[i, 2] + r[i], in this order (the map's kernel sums alike)
+    return p[:, 0:1] * T[:3, 0] + p[:, 1:2] * T[:3, 1] + p[:, 2:3] * T[:3, 2] + T[:3, 3]
 
 
 def quaternion_to_matrix(q_xyzw) -> np.ndarray:
@@ -604,15 +605,20 @@ def _clear_rays(xz, height, cam_x, cam_z, h_cam, ox, oz, res, margin, top_m, cle
 
 
 @njit(cache=True, nogil=True)
-def _finite_rows(a, finite):
-    """``finite[k]``: whether row ``k`` of ``a`` (2D) is all finite; returns how many rows are."""
+def _world_rows(pts, obstacle, T, finite, pw, ob):
+    """The finite rows of ``pts`` (rig frame), into the world by ``T`` (the paper's equation
+    (1), :func:`points_to_world`'s arithmetic), in order: ``pw[:count]`` and their obstacle
+    ids ``ob[:count]``. ``finite[k]``: whether row ``k`` is all finite. Returns ``count``."""
     count = 0
-    for k in range(a.shape[0]):
-        ok = True
-        for j in range(a.shape[1]):
-            ok = ok and math.isfinite(a[k, j])
+    for k in range(pts.shape[0]):
+        x, y, z = pts[k, 0], pts[k, 1], pts[k, 2]
+        ok = math.isfinite(x) and math.isfinite(y) and math.isfinite(z)
         finite[k] = ok
-        count += ok
+        if ok:
+            for i in range(3):
+                pw[count, i] = x * T[i, 0] + y * T[i, 1] + z * T[i, 2] + T[i, 3]
+            ob[count] = obstacle[k]
+            count += 1
     return count
 
 
@@ -779,6 +785,52 @@ def _apply_misses(cand, cr, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx,
             top_m[iz, ix] = 0.0
 
 
+@njit(cache=True, nogil=True)
+def _misses(n_cand, cand, cw, cr, T, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
+            half_b, u_max, v_max, border, half, hide_dz, miss_factor, keep_top, evidence, top_m):
+    """The first ``n_cand`` miss candidates (``cand``, their world points ``cw``) into the rig
+    frame of ``T`` (``cr``, scratch: ``(cw - r) @ R`` summed in that order), then
+    :func:`_apply_misses` on them (the other arguments are its own)."""
+    for k in range(n_cand):
+        for j in range(3):
+            cr[k, j] = (cw[k, 0] - T[0, 3]) * T[0, j] + (cw[k, 1] - T[1, 3]) * T[1, j] + (cw[k, 2] - T[2, 3]) * T[2, j]
+    _apply_misses(cand[:n_cand], cr[:n_cand], pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1,
+                  cy1, half_b, u_max, v_max, border, half, hide_dz, miss_factor, keep_top, evidence, top_m)
+
+
+@njit(cache=True, nogil=True)
+def _map_frame(pts, obstacle, puv, T, floor_y, h_cam, ox, oz, res, margin, fade, hit_weight, max_evidence,
+               free_factor, miss_threshold, keep_top, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
+               half_b, u_max, v_max, border, miss_factor, evidence, top_m, hit, cleared, finite, pw, ob, xz, height,
+               ray_scratch, cand, cw, cr):
+    """A frame into the map in one call (each call costs tens of microseconds on the cold
+    caches a stream's frame starts with): :func:`_world_rows` of the frame's rig-frame points
+    ``pts`` by the pose ``T``, :func:`_add_points` of them, and, when the miss candidates fit in
+    ``cand``, :func:`_misses` (cells of ``half = res / 2``, hidden behind points nearer by
+    ``1.5 res``). Returns the number of candidates: more than ``cand`` holds, and the caller
+    lists them (:func:`_list_candidates`) and applies their misses (:func:`_misses`)."""
+    m = _world_rows(pts, obstacle, T, finite, pw, ob)
+    n_cand = _add_points(pw[:m], ob[:m], floor_y, T[0, 3], T[2, 3], h_cam, ox, oz, res, margin, fade, hit_weight,
+                         max_evidence, free_factor, miss_threshold, keep_top, evidence, top_m, hit, cleared, xz,
+                         height, ray_scratch, cand, cw)
+    if 0 < n_cand <= cand.shape[0]:
+        _misses(n_cand, cand, cw, cr, T, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
+                half_b, u_max, v_max, border, 0.5 * res, 1.5 * res, miss_factor, keep_top, evidence, top_m)
+    return n_cand
+
+
+def _view_args(rig, volume, cfg: MapConfig) -> tuple:
+    """What :func:`_misses` needs of the view: the volume's depth (and side) limits, the rig's
+    intrinsics, half its baseline, and the in-view box of the images."""
+    z_lo, z_hi = volume.z_m
+    x_m = volume.x_m
+    m = float(cfg.border_margin_px)
+    return (float(z_lo), float(z_hi - cfg.resolution_m), x_m is not None,
+            float(x_m[0]) if x_m is not None else 0.0, float(x_m[1]) if x_m is not None else 0.0,
+            rig.fx, rig.fy, rig.cx0, rig.cy0, rig.cx1, rig.cy1, 0.5 * rig.baseline_m,
+            float(rig.width - 1 - m), float(rig.height - 1 - m), m)
+
+
 class LocalObstacleMap:
     """A 2D evidence grid on the world's ground plane (``x``, ``z``) around the robot.
 
@@ -809,12 +861,12 @@ class LocalObstacleMap:
         # scratch of update(), kept between frames
         self._hit = np.zeros((n, n), bool)
         self._cleared = np.zeros((n, n), bool)
-        self._finite = np.empty(256, bool)
-        self._xz = np.empty((256, 2))
-        self._height = np.empty(256)
+        self._finite, self._pw, self._ob = np.empty(256, bool), np.empty((256, 3)), np.empty(256, np.int64)
+        self._xz, self._height = np.empty((256, 2)), np.empty(256)
         self._ray_scratch = np.empty((3, _RAY_CHUNK))
         self._cand = np.empty(4 * n, np.int64)
-        self._cw = np.empty((4 * n, 3))
+        self._cw, self._cr = np.empty((4 * n, 3)), np.empty((4 * n, 3))
+        self._view_of = self._view = None  # (rig, volume) and what _view_args made of them
         from .warmup import warm_up
 
         warm_up()  # the kernels now, not when the first obstacle appears (quorumstereo.warmup)
@@ -861,8 +913,9 @@ class LocalObstacleMap:
             Frame time; the half-life decay needs it (without it only ``decay_per_frame`` applies).
         """
         cfg = self.config
-        T = np.asarray(T_world_rig, dtype=np.float64)
-        if T.shape != (4, 4) or not np.isfinite(T).all():
+        T = np.ascontiguousarray(T_world_rig, dtype=np.float64)
+        # (np.isfinite(T).all() costs tens of microseconds on the cold caches of a stream's frame)
+        if T.shape != (4, 4) or not all(map(math.isfinite, T.ravel().tolist())):
             raise ValueError("T_world_rig must be a finite (4, 4) matrix")
         h_cam = self.mount_height_m if self.mount_height_m is not None else result.rig.mount_height_m
         if h_cam is None:
@@ -878,50 +931,35 @@ class LocalObstacleMap:
             self._last_t = int(t_ns)
         self.frames += 1
 
-        pts = np.asarray(result.points, dtype=np.float64)
+        pts = np.ascontiguousarray(result.points, dtype=np.float64).reshape(-1, 3)
         n_rows = pts.shape[0]
         if self._finite.shape[0] < n_rows:
-            self._finite = np.empty(2 * n_rows, bool)
-            self._xz = np.empty((2 * n_rows, 2))
-            self._height = np.empty(2 * n_rows)
-        finite = self._finite[:n_rows]
-        n_pts = _finite_rows(pts, finite)
-        obstacle = np.asarray(result.obstacle)
-        if n_pts < n_rows:
-            pts_in_rig, obstacle = pts[finite], obstacle[finite]
-        else:
-            pts_in_rig = np.ascontiguousarray(pts)  # as pts[finite] would be
-        pw = points_to_world(pts_in_rig, T)
+            k = 2 * n_rows
+            self._finite, self._pw, self._ob = np.empty(k, bool), np.empty((k, 3)), np.empty(k, np.int64)
+            self._xz, self._height = np.empty((k, 2)), np.empty(k)
+        obstacle = np.ascontiguousarray(result.obstacle, dtype=np.int64)
+        puv = np.ascontiguousarray(result.uv, dtype=np.float64)
         ox, oz = float(self.origin[0]), float(self.origin[1])
         res = float(cfg.resolution_m)
-        miss_threshold = np.float32(0.5 * cfg.occupied_threshold)  # numpy compares float32 evidence in float32
-        keep_top = np.float32(0.05)
-        # fading, hits, cap, free space along the viewing rays, and the cells that may be misses
-        # (occupied, neither hit nor cleared)
-        n_cand = _add_points(pw, obstacle, float(floor_y), float(cam[0]), float(cam[2]), float(h_cam), ox, oz, res,
-                             float(cfg.clear_margin_m), np.float32(factor), np.float32(cfg.hit_weight),
-                             np.float32(cfg.max_evidence), np.float32(cfg.free_factor), miss_threshold, keep_top,
-                             self.evidence, self.top_m, self._hit, self._cleared, self._xz, self._height,
-                             self._ray_scratch, self._cand, self._cw)
-        if n_cand > self._cand.shape[0]:
-            self._cand = np.empty(2 * n_cand, np.int64)
-            self._cw = np.empty((2 * n_cand, 3))
+        if self._view_of != (result.rig, result.volume):  # the view's numbers, kept while it stays
+            self._view_of, self._view = (result.rig, result.volume), _view_args(result.rig, result.volume, cfg)
+        args = self._view
+        # numpy's float32 arithmetic and comparisons: fade to keep_top and miss_factor are float32
+        miss_threshold, keep_top = np.float32(0.5 * cfg.occupied_threshold), np.float32(0.05)
+        finite = self._finite[:n_rows]
+        n_cand = _map_frame(pts, obstacle, puv, T, float(floor_y), float(h_cam), ox, oz, res,
+                            float(cfg.clear_margin_m), np.float32(factor), np.float32(cfg.hit_weight),
+                            np.float32(cfg.max_evidence), np.float32(cfg.free_factor), miss_threshold, keep_top,
+                            *args, np.float32(cfg.miss_factor), self.evidence, self.top_m, self._hit, self._cleared,
+                            finite, self._pw, self._ob, self._xz, self._height, self._ray_scratch, self._cand, self._cw,
+                            self._cr)
+        if n_cand > self._cand.shape[0]:  # more miss candidates than the lists held: list them all
+            k = 2 * n_cand
+            self._cand, self._cw, self._cr = np.empty(k, np.int64), np.empty((k, 3)), np.empty((k, 3))
             _list_candidates(self.evidence, self._hit, self._cleared, miss_threshold, float(floor_y), ox, oz, res,
                              self.top_m, self._cand, self._cw)
-        if n_cand:
-            # misses: in view, not hidden behind a point seen this frame
-            R, r = T[:3, :3], T[:3, 3]
-            cr = (self._cw[:n_cand] - r) @ R
-            rig = result.rig
-            z_lo, z_hi = result.volume.z_m
-            x_m = result.volume.x_m
-            m = cfg.border_margin_px
-            _apply_misses(self._cand[:n_cand], cr, pts, np.asarray(result.uv, dtype=np.float64), finite, float(z_lo),
-                          float(z_hi - cfg.resolution_m), x_m is not None, float(x_m[0]) if x_m is not None else 0.0,
-                          float(x_m[1]) if x_m is not None else 0.0, rig.fx, rig.fy, rig.cx0, rig.cy0, rig.cx1,
-                          rig.cy1, 0.5 * rig.baseline_m, float(rig.width - 1 - m), float(rig.height - 1 - m),
-                          float(m), 0.5 * cfg.resolution_m, 1.5 * cfg.resolution_m, np.float32(cfg.miss_factor),
-                          keep_top, self.evidence, self.top_m)
+            _misses(n_cand, self._cand, self._cw, self._cr, T, pts, puv, finite, *args, 0.5 * res, 1.5 * res,
+                    np.float32(cfg.miss_factor), keep_top, self.evidence, self.top_m)
 
     # -- queries
     def occupied_mask(self) -> np.ndarray:
