@@ -9,9 +9,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from .config import LocatorConfig
 
 __all__ = ["main", "command_locate", "command_demo", "command_bench"]
 
@@ -23,7 +26,7 @@ class UsageError(ValueError):
     """A command-line argument that cannot be used."""
 
 
-def _config_from_args(args) -> "LocatorConfig":  # noqa: F821
+def _config_from_args(args) -> LocatorConfig:
     from .config import LocatorConfig
 
     changes = {}
@@ -131,7 +134,7 @@ def command_bench(root: str | None = None, *, repeats: int = 10, json_out: str |
     """Benchmark the engines against OpenCV on a folder of scenes (and the paper's rig)."""
     import datetime
 
-    from .bench import format_markdown, machine_description, run_bench, summarize, write_outputs
+    from .bench import format_markdown, machine_description, run_bench, write_outputs
     from .datasets import default_benchmark_root, find_scenes, load_scene, shipped_scene_path
 
     if root is None:

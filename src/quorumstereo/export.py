@@ -185,11 +185,9 @@ def result_to_ply(result, path: str | os.PathLike, *, T_world_rig: np.ndarray | 
 # ---------------------------------------------------------------------- Foxglove / MCAP
 def foxglove_available() -> bool:
     """Whether the optional ``foxglove-sdk`` package can be imported."""
-    try:
-        import foxglove  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    import importlib.util
+
+    return importlib.util.find_spec("foxglove") is not None
 
 
 def _import_foxglove():

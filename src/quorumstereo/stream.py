@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import collections
 import json
-import math
 import os
 import signal
 import sys
