@@ -786,37 +786,47 @@ def _apply_misses(cand, cr, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx,
 
 
 @njit(cache=True, nogil=True)
-def _misses(n_cand, cand, cw, cr, T, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
-            half_b, u_max, v_max, border, half, hide_dz, miss_factor, keep_top, evidence, top_m):
+def _misses(n_cand, cand, cw, cr, T, pts, puv, finite, res, miss_factor, keep_top, z_lo, z_hi, use_x, x_lo, x_hi,
+            fx, fy, cx0, cy0, cx1, cy1, half_b, u_max, v_max, border, evidence, top_m):
     """The first ``n_cand`` miss candidates (``cand``, their world points ``cw``) into the rig
     frame of ``T`` (``cr``, scratch: ``(cw - r) @ R`` summed in that order), then
-    :func:`_apply_misses` on them (the other arguments are its own)."""
+    :func:`_apply_misses` on them: cells of ``res`` (half of it either side), hidden behind
+    points nearer by ``1.5 res`` (the other arguments are its own)."""
     for k in range(n_cand):
         for j in range(3):
             cr[k, j] = (cw[k, 0] - T[0, 3]) * T[0, j] + (cw[k, 1] - T[1, 3]) * T[1, j] + (cw[k, 2] - T[2, 3]) * T[2, j]
     _apply_misses(cand[:n_cand], cr[:n_cand], pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1,
-                  cy1, half_b, u_max, v_max, border, half, hide_dz, miss_factor, keep_top, evidence, top_m)
+                  cy1, half_b, u_max, v_max, border, 0.5 * res, 1.5 * res, miss_factor, keep_top, evidence, top_m)
 
 
 @njit(cache=True, nogil=True)
-def _map_frame(pts, obstacle, puv, T, floor_y, h_cam, ox, oz, res, margin, fade, hit_weight, max_evidence,
-               free_factor, miss_threshold, keep_top, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
-               half_b, u_max, v_max, border, miss_factor, evidence, top_m, hit, cleared, finite, pw, ob, xz, height,
+def _map_frame(pts, obstacle, puv, T, floor_y, h_cam, ox, oz, fade, res, margin, hit_weight, max_evidence,
+               free_factor, miss_threshold, keep_top, miss_factor, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0,
+               cx1, cy1, half_b, u_max, v_max, border, evidence, top_m, hit, cleared, finite, pw, ob, xz, height,
                ray_scratch, cand, cw, cr):
     """A frame into the map in one call (each call costs tens of microseconds on the cold
     caches a stream's frame starts with): :func:`_world_rows` of the frame's rig-frame points
     ``pts`` by the pose ``T``, :func:`_add_points` of them, and, when the miss candidates fit in
-    ``cand``, :func:`_misses` (cells of ``half = res / 2``, hidden behind points nearer by
-    ``1.5 res``). Returns the number of candidates: more than ``cand`` holds, and the caller
-    lists them (:func:`_list_candidates`) and applies their misses (:func:`_misses`)."""
+    ``cand``, :func:`_misses`. ``res`` to ``miss_factor``: :func:`_config_args`; ``z_lo`` to
+    ``border``: :func:`_view_args`. Returns the number of candidates: more than ``cand`` holds,
+    and the caller lists them (:func:`_list_candidates`) and applies their misses (:func:`_misses`)."""
     m = _world_rows(pts, obstacle, T, finite, pw, ob)
     n_cand = _add_points(pw[:m], ob[:m], floor_y, T[0, 3], T[2, 3], h_cam, ox, oz, res, margin, fade, hit_weight,
                          max_evidence, free_factor, miss_threshold, keep_top, evidence, top_m, hit, cleared, xz,
                          height, ray_scratch, cand, cw)
     if 0 < n_cand <= cand.shape[0]:
-        _misses(n_cand, cand, cw, cr, T, pts, puv, finite, z_lo, z_hi, use_x, x_lo, x_hi, fx, fy, cx0, cy0, cx1, cy1,
-                half_b, u_max, v_max, border, 0.5 * res, 1.5 * res, miss_factor, keep_top, evidence, top_m)
+        _misses(n_cand, cand, cw, cr, T, pts, puv, finite, res, miss_factor, keep_top, z_lo, z_hi, use_x, x_lo, x_hi,
+                fx, fy, cx0, cy0, cx1, cy1, half_b, u_max, v_max, border, evidence, top_m)
     return n_cand
+
+
+def _config_args(cfg: MapConfig) -> tuple:
+    """What :func:`_map_frame` takes of the configuration: ``(res, clear_margin, hit_weight,
+    max_evidence, free_factor, miss_threshold, keep_top, miss_factor)``, the last six float32
+    (numpy's float32 arithmetic and comparisons on the float32 grid)."""
+    f32 = np.float32
+    return (float(cfg.resolution_m), float(cfg.clear_margin_m), f32(cfg.hit_weight), f32(cfg.max_evidence),
+            f32(cfg.free_factor), f32(0.5 * cfg.occupied_threshold), f32(0.05), f32(cfg.miss_factor))
 
 
 def _view_args(rig, volume, cfg: MapConfig) -> tuple:
@@ -867,6 +877,7 @@ class LocalObstacleMap:
         self._cand = np.empty(4 * n, np.int64)
         self._cw, self._cr = np.empty((4 * n, 3)), np.empty((4 * n, 3))
         self._view_of = self._view = None  # (rig, volume) and what _view_args made of them
+        self._consts = _config_args(self.config)
         from .warmup import warm_up
 
         warm_up()  # the kernels now, not when the first obstacle appears (quorumstereo.warmup)
@@ -940,26 +951,21 @@ class LocalObstacleMap:
         obstacle = np.ascontiguousarray(result.obstacle, dtype=np.int64)
         puv = np.ascontiguousarray(result.uv, dtype=np.float64)
         ox, oz = float(self.origin[0]), float(self.origin[1])
-        res = float(cfg.resolution_m)
         if self._view_of != (result.rig, result.volume):  # the view's numbers, kept while it stays
             self._view_of, self._view = (result.rig, result.volume), _view_args(result.rig, result.volume, cfg)
-        args = self._view
-        # numpy's float32 arithmetic and comparisons: fade to keep_top and miss_factor are float32
-        miss_threshold, keep_top = np.float32(0.5 * cfg.occupied_threshold), np.float32(0.05)
+        consts = self._consts
         finite = self._finite[:n_rows]
-        n_cand = _map_frame(pts, obstacle, puv, T, float(floor_y), float(h_cam), ox, oz, res,
-                            float(cfg.clear_margin_m), np.float32(factor), np.float32(cfg.hit_weight),
-                            np.float32(cfg.max_evidence), np.float32(cfg.free_factor), miss_threshold, keep_top,
-                            *args, np.float32(cfg.miss_factor), self.evidence, self.top_m, self._hit, self._cleared,
-                            finite, self._pw, self._ob, self._xz, self._height, self._ray_scratch, self._cand, self._cw,
-                            self._cr)
+        n_cand = _map_frame(pts, obstacle, puv, T, float(floor_y), float(h_cam), ox, oz, np.float32(factor), *consts,
+                            *self._view, self.evidence, self.top_m, self._hit, self._cleared, finite, self._pw,
+                            self._ob, self._xz, self._height, self._ray_scratch, self._cand, self._cw, self._cr)
         if n_cand > self._cand.shape[0]:  # more miss candidates than the lists held: list them all
             k = 2 * n_cand
             self._cand, self._cw, self._cr = np.empty(k, np.int64), np.empty((k, 3)), np.empty((k, 3))
+            res, miss_threshold, keep_top, miss_factor = consts[0], consts[5], consts[6], consts[7]
             _list_candidates(self.evidence, self._hit, self._cleared, miss_threshold, float(floor_y), ox, oz, res,
                              self.top_m, self._cand, self._cw)
-            _misses(n_cand, self._cand, self._cw, self._cr, T, pts, puv, finite, *args, 0.5 * res, 1.5 * res,
-                    np.float32(cfg.miss_factor), keep_top, self.evidence, self.top_m)
+            _misses(n_cand, self._cand, self._cw, self._cr, T, pts, puv, finite, res, miss_factor, keep_top,
+                    *self._view, self.evidence, self.top_m)
 
     # -- queries
     def occupied_mask(self) -> np.ndarray:
