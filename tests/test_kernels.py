@@ -196,7 +196,9 @@ def test_best_two_peaks_matches_the_obvious_version():
 
     rng = np.random.default_rng(3)
     for trial in range(3000):
-        n = int(rng.integers(0, 30))
+        n = int(rng.integers(0, 30)) if trial % 2 else int(rng.integers(0, 400))  # short scans, whole rays
         excl = int(rng.integers(0, 3))
-        scores = np.round(rng.normal(size=32), 1)  # rounded: ties happen
+        scores = np.round(rng.normal(size=400), 1)  # rounded: ties happen
+        if trial % 7 == 0:
+            scores[:] = -1.0  # all alike (LOWEST along a ray outside the image)
         assert _best_two_peaks(scores, n, excl) == slow(scores, n, excl)

@@ -2025,7 +2025,7 @@ def _reported(bu, bv, bfit, bstate, width, out):
     return m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _fill_reported(idx, n, bu, bv, bd, bfit, work, fxb, doffs, fx, fy, cx0, cy0, uv, disp, fit, pts, climb):
     """The reported bacteria ``idx[:n]`` as the first ``n`` rows of arrays: pixel, disparity,
     confidence in [0, 1], rig-frame point (:func:`_xyz_cam`, from the camera's ``fxb`` to

@@ -324,16 +324,50 @@ def _best_peak(scores, n):
     return best, bs
 
 
+@njit(cache=True, nogil=True, inline="always")
+def _max_of(scores, lo, hi, m):
+    """The largest of ``m`` and ``scores[lo:hi]`` (a NaN is never taken), on four running
+    maxima: with one, each step's compare and select waits for the last (a whole ray's scan
+    holds a few hundred scores; 320: 410 -> 140 ns for :func:`_best_two_peaks`)."""
+    m0 = m
+    m1 = m
+    m2 = m
+    m3 = m
+    k = lo
+    while k + 4 <= hi:
+        a0 = scores[k]
+        a1 = scores[k + 1]
+        a2 = scores[k + 2]
+        a3 = scores[k + 3]
+        m0 = a0 if a0 > m0 else m0
+        m1 = a1 if a1 > m1 else m1
+        m2 = a2 if a2 > m2 else m2
+        m3 = a3 if a3 > m3 else m3
+        k += 4
+    while k < hi:
+        a0 = scores[k]
+        m0 = a0 if a0 > m0 else m0
+        k += 1
+    m0 = m1 if m1 > m0 else m0
+    m2 = m3 if m3 > m2 else m2
+    return m2 if m2 > m0 else m0
+
+
 @njit(cache=True, nogil=True, _nrt=False)
 def _best_two_peaks(scores, n, excl):
-    """Index of the best score and the best score further than ``excl`` from it."""
-    best, bs = _best_peak(scores, n)
-    # the best further than ``excl`` from it: two plain ranges, no test per element
-    second = -1e300
-    for k in range(0, min(best - excl, n)):
-        second = max(second, scores[k])
-    for k in range(max(best + excl + 1, 0), n):
-        second = max(second, scores[k])
+    """Index of the best score (the first of equals), the score, and the best score further
+    than ``excl`` from it: the maximum (:func:`_max_of`), its first index, and the maximum of
+    the two plain ranges beside it; the same as :func:`_best_peak` and a loop of ``max``."""
+    best = -1
+    bs = _max_of(scores, 0, n, -1e300)
+    if bs > -1e300:
+        for k in range(n):
+            if scores[k] == bs:
+                best = k
+                bs = scores[k]  # a tie of 0.0 and -0.0: the first one's sign, as _best_peak's
+                break
+    second = _max_of(scores, 0, min(best - excl, n), -1e300)
+    second = _max_of(scores, max(best + excl + 1, 0), n, second)
     return best, bs, second
 
 

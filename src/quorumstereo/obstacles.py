@@ -78,7 +78,7 @@ def floor_mask(points_in_rig: np.ndarray, mount_height_m: float | None, *,
     return p[:, 1] < -float(mount_height_m) + tolerance_m
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _find(parent, i):
     while parent[i] != i:
         parent[i] = parent[parent[i]]

@@ -132,7 +132,7 @@ def build_pyramid(grey: np.ndarray, levels: int) -> list[np.ndarray]:
     return grey_pyramid(grey, levels)
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _grey_row(src, dst, n):
     """``dst[:n]`` = grey of the ``n`` BGR pixels of the flat row ``src``: ``(29 B + 150 G + 77 R
     + 128) >> 8`` (the sum fits 16 bits, so the loop works on 16 lanes at once)."""
@@ -141,14 +141,15 @@ def _grey_row(src, dst, n):
                            + np.int32(src[3 * i + 2]) * 77 + 128) >> 8)
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _grey_image(bgr, out):
     """``out`` ``(H, W)`` = grey of the C-contiguous ``(H, W, 3)`` uint8 ``bgr`` (:func:`_grey_row`)."""
+    flat = bgr.reshape(bgr.shape[0], -1)
     for y in range(out.shape[0]):
-        _grey_row(bgr[y].reshape(-1), out[y], out.shape[1])
+        _grey_row(flat[y], out[y], out.shape[1])
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _half_row(a, b, out, n):
     """``out[:n]``: 2x2 means, rounded half up, of the rows ``a`` and ``b`` (length >= 2 n)."""
     for x in range(n):  # 16-bit sums: the loop vectorises
@@ -156,7 +157,7 @@ def _half_row(a, b, out, n):
                            + np.uint16(b[2 * x + 1]) + np.uint16(2)) >> np.uint16(2))
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _upper_levels(levels, first):
     """Each ``levels[k]`` for ``k > first``: the 2x2 means of ``levels[k - 1]``."""
     for k in range(first + 1, len(levels)):
@@ -166,34 +167,39 @@ def _upper_levels(levels, first):
             _half_row(lo[2 * y], lo[2 * y + 1], up[y], up.shape[1])
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _grey_pyramid_bgr(bgr, levels):
     """Grey of the C-contiguous ``(H, W, 3)`` uint8 ``bgr`` into ``levels[0]`` ``(H, W)``, and
     each ``levels[k]`` ``(H >> k, W >> k)`` the 2x2 means of ``levels[k - 1]``, in one pass:
-    each row of level 1 is made from the two grey rows just written (still in the cache)."""
+    each row of level 1 is made from the two grey rows just written (still in the cache).
+
+    Without the runtime's reference counts (``_nrt=False``: nothing here allocates), so the
+    row views cost no atomic increment and decrement each (about 11k a pair, 5-7 % of a
+    stream frame's time before), and the image is flattened to ``(H, 3 W)`` once, not each row."""
     g0 = levels[0]
     H, W = g0.shape
+    flat = bgr.reshape(H, -1)
     y = 0
     if len(levels) > 1:
         l1 = levels[1]
         for y1 in range(l1.shape[0]):
-            _grey_row(bgr[y].reshape(-1), g0[y], W)
-            _grey_row(bgr[y + 1].reshape(-1), g0[y + 1], W)
+            _grey_row(flat[y], g0[y], W)
+            _grey_row(flat[y + 1], g0[y + 1], W)
             _half_row(g0[y], g0[y + 1], l1[y1], l1.shape[1])
             y += 2
     for yy in range(y, H):  # the rows no level-1 row takes (the last of an odd height)
-        _grey_row(bgr[yy].reshape(-1), g0[yy], W)
+        _grey_row(flat[yy], g0[yy], W)
     _upper_levels(levels, 1)
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _grey_pyramid_bgr_pair(bgr_left, levels_left, bgr_right, levels_right):
     """:func:`_grey_pyramid_bgr` of both images of a pair, in one call."""
     _grey_pyramid_bgr(bgr_left, levels_left)
     _grey_pyramid_bgr(bgr_right, levels_right)
 
 
-@njit(cache=True, nogil=True, boundscheck=False)
+@njit(cache=True, nogil=True, boundscheck=False, _nrt=False)
 def _pyramid_grey(levels):
     """Levels ``1..`` of ``levels`` from ``levels[0]`` (grey), as :func:`_grey_pyramid_bgr`."""
     _upper_levels(levels, 0)
