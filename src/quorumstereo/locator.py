@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from .colony import (EngineBuffers, EngineParams, carry_camera, carry_over_prepared, colony_kernel, gather_obstacles,
-                     run_colony, run_scan, stats_dict)
+from .colony import (_NO_SEEDS, EngineBuffers, EngineParams, _colony_args, carry_camera, carry_over_prepared,
+                     colony_kernel, gather_obstacles, run_colony, run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .preprocess import checked_pair, grey_pyramid_pair, to_grey
@@ -177,6 +177,7 @@ class Locator:
         self._stream_fields: list = []
         self._carry_cam: tuple | None = None  # the rig's numbers the carry-over kernel takes
         self._colony_key = self._colony_kernel = None  # the colony compiled for our arguments' types
+        self._colony_fixed = None  # the part of its arguments kept from frame to frame (_colony_call)
         self.reset()
 
     def _prepare(self, rig: StereoRig):
@@ -266,6 +267,21 @@ class Locator:
         self._stream_fields[_SEED_FIELD] = frame_seed
         return EngineParams._make(self._stream_fields)
 
+    def _colony_call(self, pl, pr, params: EngineParams, buf: EngineBuffers, seeds) -> tuple:
+        """The colony kernel's arguments (:func:`quorumstereo.colony.run_colony`'s): all but
+        ``params`` and ``seeds`` are made once and kept while the pyramids and the buffers
+        are the same arrays (a stream's frames), since building the tuple of twenty every
+        frame cost about 20 us on the cold caches StereoBM leaves."""
+        kept = self._colony_fixed
+        if kept is None or kept[0] is not pl[0] or kept[1] is not pr[0] or kept[2] is not buf.bu:
+            full = _colony_args(pl, pr, params, buf, None)
+            kept = self._colony_fixed = (pl[0], pr[0], buf.bu, full[:2], full[4:])
+        if seeds is None:
+            seeds = _NO_SEEDS
+        elif not (seeds.dtype == np.float64 and seeds.ndim == 2 and seeds.shape[1] == 4 and seeds.flags.c_contiguous):
+            seeds = _colony_args(pl, pr, params, buf, seeds)[3]
+        return kept[3] + (params, seeds) + kept[4]
+
     def locate(self, left: np.ndarray, right: np.ndarray) -> LocateResult:
         """Locate the obstacles in one rectified pair (see :func:`quorumstereo.locate`).
 
@@ -297,7 +313,10 @@ class Locator:
             if self._colony_key != key:
                 self._colony_key = key
                 self._colony_kernel = colony_kernel(pl, pr, run_params, buf, seeds) if aligned else None
-            run_colony(pl, pr, run_params, buf, seeds, kernel=self._colony_kernel)
+            if self._colony_kernel is None:
+                run_colony(pl, pr, run_params, buf, seeds)
+            else:
+                self._colony_kernel(*self._colony_call(pl, pr, run_params, buf, seeds))
         else:
             gl = il if il.ndim == 2 else to_grey(il, name="left image")
             gr = ir if ir.ndim == 2 else to_grey(ir, name="right image")
