@@ -147,6 +147,13 @@ def test_the_colony_compiled_for_the_stream_runs_as_numbas_dispatch(rig, approac
         if k == 2:
             np.testing.assert_array_equal(a.locate(left, right).points, b.locate(left, right).points)
     assert a._colony_kernel is not None and b._colony_kernel is None
+    # frames of two sizes in turn (resize=True): new pyramids each time, the kept arguments with them
+    a, b = (cls(rig, qs.LocatorConfig(seed=2), resize=True) for cls in (qs.Locator, Dispatched))
+    for k, p in enumerate(approach[:4]):
+        left, right = (p.left, p.right) if k % 2 else (cv2.resize(p.left, (200, 150)), cv2.resize(p.right, (200, 150)))
+        ra, rb = a.update(left, right), b.update(left, right)
+        assert ra.rig.width == left.shape[1]
+        np.testing.assert_array_equal(ra.points, rb.points)
 
 
 def test_immigrants_do_not_retrace_the_last_frame(rig, approach):
