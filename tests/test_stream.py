@@ -295,3 +295,17 @@ def test_carry_over_moves_the_points_by_the_rigs_motion():
     left = np.zeros((rig.height, rig.width), np.uint8)
     with pytest.raises(ValueError, match="T_world_rig must be a"):
         qs.Locator(rig).update(left, left, 0, T_world_rig=np.eye(3))
+
+
+def test_a_stream_of_resized_frames_carries_its_bacteria_like_one_at_the_calibrations_size(rig, approach):
+    """A calibration for 800x600 with 400x300 frames (resize=True): the carried-over bacteria are
+    projected with the frame's scaled intrinsics, so the stream is the one a calibration for
+    400x300 gives (the same rig, scaled once)."""
+    big = qs.Locator(qs.StereoRig.seed(), qs.LocatorConfig(seed=3), resize=True)
+    small = qs.Locator(rig, qs.LocatorConfig(seed=3))
+    for k, p in enumerate(approach[:4]):
+        T = _pose(0.05 * k)
+        rb, rs = big.update(p.left, p.right, T_world_rig=T), small.update(p.left, p.right, T_world_rig=T)
+        assert rb.rig.width == 400 and rb.stats["carried_over"] == rs.stats["carried_over"]
+        np.testing.assert_array_equal(rb.points, rs.points)
+    assert rs.stats["carried_over"] > 0

@@ -176,6 +176,7 @@ class Locator:
         self._stream_src = self._stream_dv = None  # what the stream frames' parameters were made from
         self._stream_fields: list = []
         self._carry_cam: tuple | None = None  # the rig's numbers the carry-over kernel takes
+        self._carry_rig: StereoRig | None = None  # the rig they are of
         self._colony_key = self._colony_kernel = None  # the colony compiled for our arguments' types
         self._colony_fixed = None  # the part of its arguments kept from frame to frame (_colony_call)
         self.reset()
@@ -234,8 +235,16 @@ class Locator:
             # world by its pose and out of it by this frame's), on the arrays this class keeps
             # (contiguous, of the kernel's types) and the rig's numbers kept once: the checks
             # and conversions of carry_over_seeds cost more than the kernel after StereoBM
-            if self._carry_cam is None:
-                self._carry_cam = carry_camera(self.rig)
+            cam_rig = self.rig
+            if self.resize:
+                # frames of another size than the calibration: the intrinsics scaled to this
+                # frame's size (what _run will use), not the calibration's
+                shape = np.shape(left)
+                if len(shape) >= 2 and (shape[1], shape[0]) != (self.rig.width, self.rig.height):
+                    cam_rig = self.rig.scaled(shape[1], shape[0])
+            if self._carry_cam is None or (cam_rig is not self._carry_rig and cam_rig != self._carry_rig):
+                self._carry_cam = carry_camera(cam_rig)
+                self._carry_rig = cam_rig
             seeds = carry_over_prepared(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
                                         self._carry_cam, n_max, T_world_rig, self._prev_pose)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
