@@ -2059,17 +2059,28 @@ def _gather_group(bu, bv, bd, bfit, bstate, work, width, fxb, doffs, fx, fy, cx0
     return uv, disp, fit, pts, climb, ids, on_floor, rows
 
 
-@njit(cache=True, nogil=True)
+@njit(cache=True, nogil=True, _nrt=False)
 def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0, cy0, half_b, fxb, doffs, width,
-                height, n_max):
-    """Where the last frame's points start the next frame: ``(u, v, d)`` rows (see
-    :func:`carry_over_seeds`); ``moved``: the points are in the rig frame of pose ``T_prev``
-    and are moved into that of ``T_new`` (both rigid)."""
+                height, n_max, iw, fw, out):
+    """Where the last frame's points start the next frame: ``(u, v, d, step)`` rows into
+    ``out[:m]``, returns ``m`` (see :func:`carry_over_seeds`); ``moved``: the points are in the
+    rig frame of pose ``T_prev`` and are moved into that of ``T_new`` (both rigid).
+
+    Allocates nothing (``_nrt=False``: no reference counts either; a stream frame's first
+    kernel runs on the cold caches StereoBM leaves, where each allocation and numba's argsort
+    cost microseconds): ``iw`` ``(5, N + 2)`` int64 and ``fw`` ``(4, N)`` float64 are
+    scratch, ``out`` is ``(N, 4)``. The fittest-first order is a stable merge sort by
+    ``-fitness`` (``np.argsort(..., kind="mergesort")``'s order; fitness is finite)."""
     n = pts.shape[0]
-    kept = np.empty(n, np.int64)
-    u = np.empty(n)
-    v = np.empty(n)
-    d = np.empty(n)
+    kept = iw[0]
+    by_fit = iw[1]
+    tmp = iw[2]
+    rank = iw[3]
+    cnt = iw[4]  # per obstacle, then per rank: counts (at most n + 2 of either)
+    u = fw[0]
+    v = fw[1]
+    d = fw[2]
+    neg_fit = fw[3]
     nk = 0
     g_max = -1
     for i in range(n):
@@ -2095,40 +2106,65 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
         u[nk] = ui
         v[nk] = vi
         d[nk] = di
+        neg_fit[nk] = -fitness[i]
         g_max = max(g_max, obstacle[i])
         nk += 1
-    neg_fit = np.empty(nk)
-    for k in range(nk):
-        neg_fit[k] = -fitness[kept[k]]
-    by_fit = np.argsort(neg_fit, kind="mergesort")  # fittest first, stable
+    # fittest first, stable: bottom-up merge sort of the indices by -fitness
+    for a in range(nk):
+        by_fit[a] = a
+    src, dst = by_fit, tmp
+    width_run = 1
+    while width_run < nk:
+        for lo in range(0, nk, 2 * width_run):
+            mid = min(lo + width_run, nk)
+            hi = min(lo + 2 * width_run, nk)
+            i, j, k = lo, mid, lo
+            while i < mid and j < hi:
+                if neg_fit[src[j]] < neg_fit[src[i]]:
+                    dst[k] = src[j]
+                    j += 1
+                else:
+                    dst[k] = src[i]
+                    i += 1
+                k += 1
+            while i < mid:
+                dst[k] = src[i]
+                i += 1
+                k += 1
+            while j < hi:
+                dst[k] = src[j]
+                j += 1
+                k += 1
+        src, dst = dst, src
+        width_run *= 2
     # each point's rank among the points of its obstacle, fittest first (-1: no obstacle)
-    seen = np.zeros(g_max + 2, np.int64)
-    rank = np.empty(nk, np.int64)
+    for g in range(g_max + 2):
+        cnt[g] = 0
     r_max = -1
     for a in range(nk):
-        g = obstacle[kept[by_fit[a]]] + 1
-        rank[a] = seen[g]
-        seen[g] += 1
+        g = obstacle[kept[src[a]]] + 1
+        rank[a] = cnt[g]
+        cnt[g] += 1
         r_max = max(r_max, rank[a])
     # round robin: every obstacle's fittest, then every obstacle's second, ... (stable: a
     # counting sort by rank, in order of fitness within a rank)
     m = min(n_max, nk)
-    out = np.empty((m, 4))
-    first = np.zeros(r_max + 2, np.int64)
+    for r in range(r_max + 2):
+        cnt[r] = 0
     for a in range(nk):
-        first[rank[a] + 1] += 1
+        cnt[rank[a] + 1] += 1
     for r in range(r_max + 1):
-        first[r + 1] += first[r]
+        cnt[r + 1] += cnt[r]
     for a in range(nk):
-        k = first[rank[a]]
-        first[rank[a]] = k + 1
+        k = cnt[rank[a]]
+        cnt[rank[a]] = k + 1
         if k < m:
-            j = by_fit[a]
+            j = src[a]
             out[k, 0] = u[j]
             out[k, 1] = v[j]
             out[k, 2] = d[j]
             out[k, 3] = climb[kept[j]]
-    return out
+    return m
 
 
 _EYE4 = np.eye(4)
@@ -2165,14 +2201,25 @@ def carry_camera(rig) -> tuple[float, ...]:
             float(rig.focal_baseline), float(rig.doffs), float(rig.width), float(rig.height))
 
 
+def carry_work(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Scratch and output of :func:`_carry_over` for up to ``n`` points (a stream keeps them)."""
+    return np.empty((5, n + 2), np.int64), np.empty((4, n)), np.empty((n, 4))
+
+
 def carry_over_prepared(points_in_rig, fitness, obstacle, climb_px, camera: tuple, n_max: int,
-                        T_world_rig=None, T_world_rig_prev=None) -> np.ndarray:
+                        T_world_rig=None, T_world_rig_prev=None, *, work=None) -> np.ndarray:
     """:func:`carry_over_seeds` on arrays already of the kernel's types (C-contiguous float64,
     ``obstacle`` int64, poses ``(4, 4)`` float64 or ``None``) and ``camera`` from
-    :func:`carry_camera`, without checks or conversions: what a stream calls every frame."""
+    :func:`carry_camera`, without checks or conversions: what a stream calls every frame.
+    ``work``: :func:`carry_work` for at least as many points (the result is a view of its
+    output), or ``None`` to make it here."""
     moved = T_world_rig is not None and T_world_rig_prev is not None
-    return _carry_over(points_in_rig, fitness, obstacle, climb_px, T_world_rig if moved else _EYE4,
-                       T_world_rig_prev if moved else _EYE4, moved, *camera, n_max)
+    n = points_in_rig.shape[0]
+    if work is None or work[2].shape[0] < n:
+        work = carry_work(n)
+    m = _carry_over(points_in_rig, fitness, obstacle, climb_px, T_world_rig if moved else _EYE4,
+                    T_world_rig_prev if moved else _EYE4, moved, *camera, n_max, *work)
+    return work[2][:m]
 
 
 def gather_obstacles(buffers: "EngineBuffers", width: int, params: EngineParams, *, mount_height_m: float | None,

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from .colony import (_NO_SEEDS, EngineBuffers, EngineParams, _colony_args, carry_camera, carry_over_prepared,
-                     colony_kernel, gather_obstacles, run_colony, run_scan, stats_dict)
+                     carry_work, colony_kernel, gather_obstacles, run_colony, run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .preprocess import checked_pair, grey_pyramid_pair, to_grey
@@ -177,6 +177,7 @@ class Locator:
         self._stream_fields: list = []
         self._carry_cam: tuple | None = None  # the rig's numbers the carry-over kernel takes
         self._carry_rig: StereoRig | None = None  # the rig they are of
+        self._carry_work: tuple | None = None  # its scratch and output (colony.carry_work)
         self._colony_key = self._colony_kernel = None  # the colony compiled for our arguments' types
         self._colony_fixed = None  # the part of its arguments kept from frame to frame (_colony_call)
         self.reset()
@@ -245,8 +246,11 @@ class Locator:
             if self._carry_cam is None or (cam_rig is not self._carry_rig and cam_rig != self._carry_rig):
                 self._carry_cam = carry_camera(cam_rig)
                 self._carry_rig = cam_rig
+            work = self._carry_work
+            if work is None or work[2].shape[0] < len(self._prev_points):
+                work = self._carry_work = carry_work(max(len(self._prev_points), self.config.agents))
             seeds = carry_over_prepared(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
-                                        self._carry_cam, n_max, T_world_rig, self._prev_pose)
+                                        self._carry_cam, n_max, T_world_rig, self._prev_pose, work=work)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
