@@ -2068,19 +2068,16 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
 
     Allocates nothing (``_nrt=False``: no reference counts either; a stream frame's first
     kernel runs on the cold caches StereoBM leaves, where each allocation and numba's argsort
-    cost microseconds): ``iw`` ``(5, N + 2)`` int64 and ``fw`` ``(4, N)`` float64 are
-    scratch, ``out`` is ``(N, 4)``. The fittest-first order is a stable merge sort by
-    ``-fitness`` (``np.argsort(..., kind="mergesort")``'s order; fitness is finite)."""
+    cost microseconds): ``iw`` ``(5, N + 2)`` int64 and ``fw`` ``(N, 4)`` float64 are
+    scratch, ``out`` is ``(N, 4)``. The fittest-first order is the colony's stable sort
+    (:func:`_sort_by_depth`, on ``-fitness`` in ``fw[:, 2]``): ``np.argsort(...,
+    kind="mergesort")``'s order, fitness being finite."""
     n = pts.shape[0]
     kept = iw[0]
     by_fit = iw[1]
     tmp = iw[2]
     rank = iw[3]
     cnt = iw[4]  # per obstacle, then per rank: counts (at most n + 2 of either)
-    u = fw[0]
-    v = fw[1]
-    d = fw[2]
-    neg_fit = fw[3]
     nk = 0
     g_max = -1
     for i in range(n):
@@ -2103,46 +2100,22 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
         if not (ui >= 0.0 and ui <= width - 1 and vi >= 0.0 and vi <= height - 1 and np.isfinite(di)):
             continue
         kept[nk] = i
-        u[nk] = ui
-        v[nk] = vi
-        d[nk] = di
-        neg_fit[nk] = -fitness[i]
+        fw[nk, 0] = ui
+        fw[nk, 1] = vi
+        fw[nk, 2] = -fitness[i]
+        fw[nk, 3] = di
         g_max = max(g_max, obstacle[i])
         nk += 1
-    # fittest first, stable: bottom-up merge sort of the indices by -fitness
+    # fittest first, stable
     for a in range(nk):
         by_fit[a] = a
-    src, dst = by_fit, tmp
-    width_run = 1
-    while width_run < nk:
-        for lo in range(0, nk, 2 * width_run):
-            mid = min(lo + width_run, nk)
-            hi = min(lo + 2 * width_run, nk)
-            i, j, k = lo, mid, lo
-            while i < mid and j < hi:
-                if neg_fit[src[j]] < neg_fit[src[i]]:
-                    dst[k] = src[j]
-                    j += 1
-                else:
-                    dst[k] = src[i]
-                    i += 1
-                k += 1
-            while i < mid:
-                dst[k] = src[i]
-                i += 1
-                k += 1
-            while j < hi:
-                dst[k] = src[j]
-                j += 1
-                k += 1
-        src, dst = dst, src
-        width_run *= 2
+    _sort_by_depth(by_fit, fw, nk, tmp)
     # each point's rank among the points of its obstacle, fittest first (-1: no obstacle)
     for g in range(g_max + 2):
         cnt[g] = 0
     r_max = -1
     for a in range(nk):
-        g = obstacle[kept[src[a]]] + 1
+        g = obstacle[kept[by_fit[a]]] + 1
         rank[a] = cnt[g]
         cnt[g] += 1
         r_max = max(r_max, rank[a])
@@ -2159,10 +2132,10 @@ def _carry_over(pts, fitness, obstacle, climb, T_new, T_prev, moved, fx, fy, cx0
         k = cnt[rank[a]]
         cnt[rank[a]] = k + 1
         if k < m:
-            j = src[a]
-            out[k, 0] = u[j]
-            out[k, 1] = v[j]
-            out[k, 2] = d[j]
+            j = by_fit[a]
+            out[k, 0] = fw[j, 0]
+            out[k, 1] = fw[j, 1]
+            out[k, 2] = fw[j, 3]
             out[k, 3] = climb[kept[j]]
     return m
 
@@ -2203,7 +2176,7 @@ def carry_camera(rig) -> tuple[float, ...]:
 
 def carry_work(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Scratch and output of :func:`_carry_over` for up to ``n`` points (a stream keeps them)."""
-    return np.empty((5, n + 2), np.int64), np.empty((4, n)), np.empty((n, 4))
+    return np.empty((5, n + 2), np.int64), np.empty((n, 4)), np.empty((n, 4))
 
 
 def carry_over_prepared(points_in_rig, fitness, obstacle, climb_px, camera: tuple, n_max: int,
@@ -2307,18 +2280,33 @@ MAX_LEVELS = 3
 _NO_LEVEL = np.zeros((1, 1), np.uint8)
 
 
+def colony_fixed_args(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers) -> tuple[tuple, tuple]:
+    """The arguments of :func:`_colony` before ``params`` (the padded pyramids) and after the
+    seeds (the buffers): what stays the same from frame to frame of a stream while the
+    pyramids and the buffers are the same arrays (a stream keeps them)."""
+    pad = (_NO_LEVEL,) * (MAX_LEVELS + 1 - len(pyr_left))
+    return ((tuple(pyr_left) + pad, tuple(pyr_right) + pad),
+            (buffers.bu, buffers.bv, buffers.bd, buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats,
+             buffers.scratch, buffers.acc, buffers.work, buffers.barren, buffers.periodic, buffers.iwork,
+             buffers.fwork, buffers.small, buffers.cover_grid(pyr_left[0].shape, params)))
+
+
+def colony_seeds_arg(seeds) -> np.ndarray:
+    """``seeds`` as :func:`_colony` takes them: ``(K, 4)`` or ``(K, 3)`` C-contiguous float64
+    (``None``: none); :func:`carry_over_seeds`'s rows pass as they are."""
+    if seeds is None:
+        return _NO_SEEDS
+    if (isinstance(seeds, np.ndarray) and seeds.dtype == np.float64 and seeds.ndim == 2 and seeds.shape[1] == 4
+            and seeds.flags.c_contiguous):
+        return seeds
+    seeds = np.ascontiguousarray(seeds, dtype=np.float64)
+    return seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
+
+
 def _colony_args(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds) -> tuple:
     """The arguments of :func:`_colony` for :func:`run_colony`."""
-    if seeds is None:
-        seeds = _NO_SEEDS
-    else:
-        seeds = np.ascontiguousarray(seeds, dtype=np.float64)
-        seeds = seeds if seeds.ndim == 2 and seeds.shape[1] == 4 else seeds.reshape(-1, 3)
-    pad = (_NO_LEVEL,) * (MAX_LEVELS + 1 - len(pyr_left))
-    return (tuple(pyr_left) + pad, tuple(pyr_right) + pad, params, seeds, buffers.bu, buffers.bv, buffers.bd,
-            buffers.bsim, buffers.bfit, buffers.bstate, buffers.stats, buffers.scratch, buffers.acc,
-            buffers.work, buffers.barren, buffers.periodic, buffers.iwork, buffers.fwork, buffers.small,
-            buffers.cover_grid(pyr_left[0].shape, params))
+    head, tail = colony_fixed_args(pyr_left, pyr_right, params, buffers)
+    return head + (params, colony_seeds_arg(seeds)) + tail
 
 
 def run_colony(pyr_left, pyr_right, params: EngineParams, buffers: EngineBuffers, seeds=None, *,

@@ -11,8 +11,8 @@ import time
 
 import numpy as np
 
-from .colony import (_NO_SEEDS, EngineBuffers, EngineParams, _colony_args, carry_camera, carry_over_prepared,
-                     carry_work, colony_kernel, gather_obstacles, run_colony, run_scan, stats_dict)
+from .colony import (EngineBuffers, EngineParams, carry_camera, carry_over_prepared, carry_work, colony_fixed_args,
+                     colony_kernel, colony_seeds_arg, gather_obstacles, run_colony, run_scan, stats_dict)
 from .config import LocatorConfig
 from .kernels import SIMILARITIES
 from .preprocess import checked_pair, grey_pyramid_pair, to_grey
@@ -225,36 +225,15 @@ class Locator:
         T_world_rig : (4, 4) float ndarray, optional
             Pose of the rig in the world at this frame (rigid).
         """
-        seeds = None
         if T_world_rig is not None:
             T_world_rig = np.ascontiguousarray(T_world_rig, dtype=np.float64)
             if T_world_rig.shape != (4, 4):
                 raise ValueError(f"T_world_rig must be a (4, 4) matrix, got shape {T_world_rig.shape}")
-        if self._prev_points is not None and len(self._prev_points):
-            n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
-            # moved by the rig's motion (inside the kernel: the last frame's points, into the
-            # world by its pose and out of it by this frame's), on the arrays this class keeps
-            # (contiguous, of the kernel's types) and the rig's numbers kept once: the checks
-            # and conversions of carry_over_seeds cost more than the kernel after StereoBM
-            cam_rig = self.rig
-            if self.resize:
-                # frames of another size than the calibration: the intrinsics scaled to this
-                # frame's size (what _run will use), not the calibration's
-                shape = np.shape(left)
-                if len(shape) >= 2 and (shape[1], shape[0]) != (self.rig.width, self.rig.height):
-                    cam_rig = self.rig.scaled(shape[1], shape[0])
-            if self._carry_cam is None or (cam_rig is not self._carry_rig and cam_rig != self._carry_rig):
-                self._carry_cam = carry_camera(cam_rig)
-                self._carry_rig = cam_rig
-            work = self._carry_work
-            if work is None or work[2].shape[0] < len(self._prev_points):
-                work = self._carry_work = carry_work(max(len(self._prev_points), self.config.agents))
-            seeds = carry_over_prepared(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
-                                        self._carry_cam, n_max, T_world_rig, self._prev_pose, work=work)
         # fresh random numbers each frame (immigrants must not retrace the last frame's
         # colony), reproducible from the seed and the frame's index in the stream
         self._frame_index += 1
-        res = self._run(left, right, seeds, frame_seed=(self.config.seed * 1_000_003 + self._frame_index) % 2**32)
+        res = self._run(left, right, frame_seed=(self.config.seed * 1_000_003 + self._frame_index) % 2**32,
+                        T_world_rig=T_world_rig)
         self._prev_points = res.points.copy()
         self._prev_fitness = res.fitness.copy()
         self._prev_obstacle = np.asarray(res.obstacle, dtype=np.int64).copy()
@@ -280,29 +259,45 @@ class Locator:
         self._stream_fields[_SEED_FIELD] = frame_seed
         return EngineParams._make(self._stream_fields)
 
+    def _carried(self, rig: StereoRig, T_world_rig) -> np.ndarray | None:
+        """Where the last frame's bacteria start this frame (:func:`carry_over_prepared`), or
+        ``None``: its points moved by the rig's motion (inside the kernel: into the world by
+        the last pose, out of it by this frame's) and projected with ``rig``, this frame's
+        (scaled to its size with ``resize``), on the arrays this class keeps and the rig's
+        numbers kept while the rig stays (the checks and conversions of carry_over_seeds cost
+        more than the kernel after StereoBM)."""
+        if self._prev_points is None or not len(self._prev_points):
+            return None
+        if self._carry_cam is None or (rig is not self._carry_rig and rig != self._carry_rig):
+            self._carry_cam, self._carry_rig = carry_camera(rig), rig
+        work = self._carry_work
+        if work is None or work[2].shape[0] < len(self._prev_points):
+            work = self._carry_work = carry_work(max(len(self._prev_points), self.config.agents))
+        n_max = int(round(self.config.agents * (1.0 - self.config.immigration)))
+        return carry_over_prepared(self._prev_points, self._prev_fitness, self._prev_obstacle, self._prev_dd,
+                                   self._carry_cam, n_max, T_world_rig, self._prev_pose, work=work)
+
     def _colony_call(self, pl, pr, params: EngineParams, buf: EngineBuffers, seeds) -> tuple:
         """The colony kernel's arguments (:func:`quorumstereo.colony.run_colony`'s): all but
-        ``params`` and ``seeds`` are made once and kept while the pyramids and the buffers
-        are the same arrays (a stream's frames), since building the tuple of twenty every
-        frame cost about 20 us on the cold caches StereoBM leaves."""
+        ``params`` and ``seeds`` (:func:`colony_fixed_args`) are kept while the pyramids and
+        the buffers are the same arrays (a stream's frames), since building the tuple of
+        twenty every frame cost about 20 us on the cold caches StereoBM leaves."""
         kept = self._colony_fixed
         if kept is None or kept[0] is not pl[0] or kept[1] is not pr[0] or kept[2] is not buf.bu:
-            full = _colony_args(pl, pr, params, buf, None)
-            kept = self._colony_fixed = (pl[0], pr[0], buf.bu, full[:2], full[4:])
-        if seeds is None:
-            seeds = _NO_SEEDS
-        elif not (seeds.dtype == np.float64 and seeds.ndim == 2 and seeds.shape[1] == 4 and seeds.flags.c_contiguous):
-            seeds = _colony_args(pl, pr, params, buf, seeds)[3]
-        return kept[3] + (params, seeds) + kept[4]
+            kept = self._colony_fixed = (pl[0], pr[0], buf.bu, *colony_fixed_args(pl, pr, params, buf))
+        return kept[3] + (params, colony_seeds_arg(seeds)) + kept[4]
 
     def locate(self, left: np.ndarray, right: np.ndarray) -> LocateResult:
         """Locate the obstacles in one rectified pair (see :func:`quorumstereo.locate`).
 
         Each call is independent of the last (see :meth:`update` for streams).
         """
-        return self._run(left, right, None)
+        return self._run(left, right)
 
-    def _run(self, left: np.ndarray, right: np.ndarray, seeds, frame_seed: int | None = None) -> LocateResult:
+    def _run(self, left: np.ndarray, right: np.ndarray, frame_seed: int | None = None,
+             T_world_rig: np.ndarray | None = None) -> LocateResult:
+        """One pair; a frame of a stream (``frame_seed`` given) starts from the bacteria the
+        last frame carried over (``T_world_rig``: its pose, checked by :meth:`update`)."""
         t0 = time.perf_counter()
         il, ir, rig = checked_pair(left, right, self.rig, resize=self.resize)
         params, volume, buf = self._prepare(rig)
@@ -314,6 +309,7 @@ class Locator:
             pl, pr = grey_pyramid_pair(il, ir, params.levels, out=self._pyr)
             gl, gr = pl[0], pr[0]
             t1 = time.perf_counter()  # preprocess: checks, grey and pyramid
+            seeds = None if frame_seed is None else self._carried(rig, T_world_rig)
             if self._dv is None:  # vertical_offset_px="auto": measured on the first frame
                 run_colony(pl, pr, params, buf, seeds)
                 self._dv = estimate_vertical_offset(gl, gr, buf, params, max_offset_px=cfg.max_vertical_offset_px)
